@@ -1,0 +1,1 @@
+"""The onboard program: model, equilibria, controller, estimators, CAN I/O, safety, telemetry."""
