@@ -1,0 +1,632 @@
+"""ODrive CANSimple frames, firmware 0.6.x numbering, for the four wheel motors.
+
+Arbitration id = node_id << 5 | cmd_id (11-bit, classic CAN); payloads are
+little-endian. Node ids default to 0..3 = FL, FR, RL, RR and are
+configurable; node id 4 is reserved, because ids 0x080-0x09F carry the
+project's own frames (see :mod:`protocol.can_frames`).
+
+Checked against ODrive's published 0.6 definitions (the generated
+``can_simple_messages.hpp`` in odriverobotics/ODriveArduino, the
+odrive-cansimple-0.6.x DBC, the enums in ``ODriveEnums.h``). Where they
+differ from what one might expect, or from 0.5.x:
+
+* 0.5.x reuses ids: 0x03 was Get_Motor_Error and 0x1C Get_ADC_Voltage; in
+  0.6 they are Get_Error (active_errors, disarm_reason) and Get_Torques.
+  ODrive's repository DBC (tools/odrive-cansimple.dbc) is the 0.5.6 layout.
+* Heartbeat: the trajectory-done flag is a single bit (bit 48, byte 6 bit 0)
+  in ODrive's DBC, not a byte; byte 7 and bits 49-55 are reserved. We send
+  byte 6 as 0/1 (so ``struct.unpack('<IBBB', data[:7])`` readers also work)
+  and on receive read only bit 0, ignoring the reserved bits.
+* Set_Axis_State and Set_Input_Torque are DLC 8 in ODrive's DBC, with the
+  value in bytes 0-3 and bytes 4-7 zero. ODrive's own Python examples send
+  Set_Axis_State with a 4-byte payload, so decode also accepts DLC 4 for
+  these two (what the firmware tolerates); encode always sends DLC 8.
+* Clear_Errors is DLC 1 in 0.6 (u8 ``identify``: non-zero also blinks the
+  LED); 0.5.x sent it empty, so decode accepts DLC 0 (identify = 0) as well.
+* Estop is DLC 0. The firmware answers it by disarming with
+  ODriveError.ESTOP_REQUESTED; only Clear_Errors brings the axis back.
+* Polled (RTR) requests are not modelled: this project uses the controllers'
+  cyclic messages only (DESIGN.md: any frame to an axis feeds its watchdog).
+* Other 0.6 cyclic messages (Get_Iq, Get_Temperature, Get_Powers, ...) are
+  not part of this bus' contract and decode as ``unknown_id``.
+
+Commands (what the agent sends, the HIL consumes) are checked strictly:
+enum values must be known, torques within :class:`Limits`. Feedback enums
+(heartbeat axis_state, procedure_result, error bits) are kept as plain ints
+so a firmware that adds a state still delivers its heartbeat; use
+``AxisState(value)`` where a name is wanted.
+"""
+from __future__ import annotations
+
+import math
+import struct
+from dataclasses import dataclass
+from enum import IntEnum, IntFlag
+from functools import lru_cache
+from typing import ClassVar
+
+import numpy as np
+
+from .wire import FrameError, check_dlc, is_int, pack_f32, unpack_f32
+
+__all__ = [
+    "Cmd",
+    "AxisState",
+    "ControlMode",
+    "InputMode",
+    "ProcedureResult",
+    "ODriveError",
+    "Limits",
+    "DEFAULT_LIMITS",
+    "DEFAULT_NODE_IDS",
+    "NODE_ID_MAX",
+    "RESERVED_NODE_IDS",
+    "arbitration_id",
+    "split_id",
+    "validate_node_ids",
+    "OdriveMessage",
+    "Heartbeat",
+    "Estop",
+    "GetError",
+    "SetAxisState",
+    "GetEncoderEstimates",
+    "SetControllerMode",
+    "SetInputTorque",
+    "GetBusVoltageCurrent",
+    "ClearErrors",
+    "GetTorques",
+    "MESSAGE_TYPES",
+    "decode_odrive",
+    "wheel_to_motor_torque",
+    "motor_to_wheel_torque",
+    "wheel_to_motor_velocity",
+    "motor_to_wheel_velocity",
+    "motor_to_wheel_angle",
+]
+
+NODE_ID_MAX = 0x3F
+#: Wheel index -> node id, FL, FR, RL, RR.
+DEFAULT_NODE_IDS: tuple[int, int, int, int] = (0, 1, 2, 3)
+#: Node 4's id block (0x080-0x09F) is the project's e-stop and IMU frames.
+RESERVED_NODE_IDS = frozenset({4})
+
+
+class Cmd(IntEnum):
+    HEARTBEAT = 0x01
+    ESTOP = 0x02
+    GET_ERROR = 0x03
+    SET_AXIS_STATE = 0x07
+    GET_ENCODER_ESTIMATES = 0x09
+    SET_CONTROLLER_MODE = 0x0B
+    SET_INPUT_TORQUE = 0x0E
+    GET_BUS_VOLTAGE_CURRENT = 0x17
+    CLEAR_ERRORS = 0x18
+    GET_TORQUES = 0x1C
+
+
+class AxisState(IntEnum):
+    UNDEFINED = 0
+    IDLE = 1
+    STARTUP_SEQUENCE = 2
+    FULL_CALIBRATION_SEQUENCE = 3
+    MOTOR_CALIBRATION = 4
+    SENSORLESS_CONTROL = 5
+    ENCODER_INDEX_SEARCH = 6
+    ENCODER_OFFSET_CALIBRATION = 7
+    CLOSED_LOOP_CONTROL = 8
+    LOCKIN_SPIN = 9
+    ENCODER_DIR_FIND = 10
+    HOMING = 11
+    ENCODER_HALL_POLARITY_CALIBRATION = 12
+    ENCODER_HALL_PHASE_CALIBRATION = 13
+    ANTICOGGING_CALIBRATION = 14
+
+
+class ControlMode(IntEnum):
+    VOLTAGE_CONTROL = 0
+    TORQUE_CONTROL = 1
+    VELOCITY_CONTROL = 2
+    POSITION_CONTROL = 3
+
+
+class InputMode(IntEnum):
+    INACTIVE = 0
+    PASSTHROUGH = 1
+    VEL_RAMP = 2
+    POS_FILTER = 3
+    MIX_CHANNELS = 4
+    TRAP_TRAJ = 5
+    TORQUE_RAMP = 6
+    MIRROR = 7
+    TUNING = 8
+
+
+class ProcedureResult(IntEnum):
+    SUCCESS = 0
+    BUSY = 1
+    CANCELLED = 2
+    DISARMED = 3
+    NO_RESPONSE = 4
+    POLE_PAIR_CPR_MISMATCH = 5
+    PHASE_RESISTANCE_OUT_OF_RANGE = 6
+    PHASE_INDUCTANCE_OUT_OF_RANGE = 7
+    UNBALANCED_PHASES = 8
+    INVALID_MOTOR_TYPE = 9
+    ILLEGAL_HALL_STATE = 10
+    TIMEOUT = 11
+    HOMING_WITHOUT_ENDSTOP = 12
+    INVALID_STATE = 13
+    NOT_CALIBRATED = 14
+    NOT_CONVERGING = 15
+
+
+class ODriveError(IntFlag):
+    """0.6 ``ODrive.Error`` bits (heartbeat axis_error, Get_Error fields)."""
+
+    NONE = 0
+    INITIALIZING = 0x1
+    SYSTEM_LEVEL = 0x2
+    TIMING_ERROR = 0x4
+    MISSING_ESTIMATE = 0x8
+    BAD_CONFIG = 0x10
+    DRV_FAULT = 0x20
+    MISSING_INPUT = 0x40
+    DC_BUS_OVER_VOLTAGE = 0x100
+    DC_BUS_UNDER_VOLTAGE = 0x200
+    DC_BUS_OVER_CURRENT = 0x400
+    DC_BUS_OVER_REGEN_CURRENT = 0x800
+    CURRENT_LIMIT_VIOLATION = 0x1000
+    MOTOR_OVER_TEMP = 0x2000
+    INVERTER_OVER_TEMP = 0x4000
+    VELOCITY_LIMIT_VIOLATION = 0x8000
+    POSITION_LIMIT_VIOLATION = 0x10000
+    WATCHDOG_TIMER_EXPIRED = 0x1000000
+    ESTOP_REQUESTED = 0x2000000
+    SPINOUT_DETECTED = 0x4000000
+    BRAKE_RESISTOR_DISARMED = 0x8000000
+    THERMISTOR_DISCONNECTED = 0x10000000
+    CALIBRATION_ERROR = 0x40000000
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Plausibility bounds applied on encode and decode (motor side, bus units).
+
+    A frame outside them raises FrameError(kind="range"): the sender refuses
+    to put it on the bus, the receiver refuses to act on it. The torque
+    estimate gets a looser bound than the command because a measured torque
+    overshoots a saturated setpoint a little and must still be delivered.
+    """
+
+    torque_abs_max: float = 1.2  # N m: Set_Input_Torque, Get_Torques.target
+    torque_estimate_abs_max: float = 2.4  # N m: Get_Torques.estimate
+    vel_abs_max: float = 200.0  # rev/s: Get_Encoder_Estimates.vel
+    bus_voltage_max: float = 100.0  # V
+    bus_current_abs_max: float = 200.0  # A
+
+    def __post_init__(self) -> None:
+        for name in ("torque_abs_max", "torque_estimate_abs_max", "vel_abs_max", "bus_voltage_max", "bus_current_abs_max"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"Limits.{name} must be a finite positive number, got {v!r}")
+
+    @classmethod
+    def for_wheel_torque(cls, tau_max_wheel: float, gear_ratio: float, margin: float = 1.0, **kw) -> "Limits":
+        """Bounds for a car whose wheel torque limit is ``tau_max_wheel`` (N m)."""
+        t = float(tau_max_wheel) / float(gear_ratio) * float(margin)
+        return cls(torque_abs_max=t, torque_estimate_abs_max=2.0 * t, **kw)
+
+
+DEFAULT_LIMITS = Limits()
+
+
+def arbitration_id(node_id: int, cmd: int) -> int:
+    if not (is_int(node_id) and 0 <= node_id <= NODE_ID_MAX):
+        raise FrameError(f"node_id {node_id!r} not in 0..{NODE_ID_MAX}", "unknown_id")
+    if node_id in RESERVED_NODE_IDS:
+        raise FrameError(f"node_id {node_id} is reserved for the project's frames", "unknown_id")
+    return int(node_id) << 5 | int(cmd)
+
+
+def split_id(arbitration_id: int) -> tuple[int, int]:
+    """(node_id, cmd_id) of an 11-bit CANSimple id."""
+    return arbitration_id >> 5, arbitration_id & 0x1F
+
+
+def validate_node_ids(node_ids) -> tuple[int, ...]:
+    """Node-id config check: distinct ints in 0..63, none reserved. ValueError otherwise."""
+    ids = tuple(node_ids)
+    for n in ids:
+        if not (is_int(n) and 0 <= n <= NODE_ID_MAX):
+            raise ValueError(f"node id {n!r} not an int in 0..{NODE_ID_MAX}")
+        if n in RESERVED_NODE_IDS:
+            raise ValueError(f"node id {n} is reserved (ids 0x080-0x09F carry the e-stop and IMU frames)")
+    if len(set(ids)) != len(ids):
+        raise ValueError(f"node ids {ids} are not distinct")
+    return ids
+
+
+@lru_cache(maxsize=256)
+def _f32_ceil(limit: float) -> float:
+    """Smallest float32 >= limit.
+
+    Bounds are compared in float32, the precision on the wire: 1.2 N m goes
+    out as 1.2000000477, and a receiver comparing that with the float64 1.2
+    would reject a command exactly at the torque limit.
+    """
+    f = np.float32(limit)
+    if float(f) < limit:
+        f = np.nextafter(f, np.float32(np.inf))
+    return float(f)
+
+
+def _range(name: str, value: float, lo: float, hi: float) -> None:
+    """value (already float32-rounded) within [lo, hi] widened to float32."""
+    lo32, hi32 = -_f32_ceil(-lo), _f32_ceil(hi)
+    if not lo32 <= value <= hi32:
+        raise FrameError(f"{name}={value!r} outside [{lo:g}, {hi:g}]", "range")
+
+
+def _wire(name: str, value: float) -> tuple[bytes, float]:
+    """(float32 bytes, the float32 value a receiver will see)."""
+    data = pack_f32(name, value)
+    return data, unpack_f32(name, data, 0)
+
+
+def _uint(name: str, value: int, bits: int) -> int:
+    if not is_int(value):
+        raise FrameError(f"{name}={value!r} is not an int", "range")
+    if not 0 <= value < (1 << bits):
+        raise FrameError(f"{name}={value!r} does not fit u{bits}", "range")
+    return int(value)
+
+
+def _enum(name: str, enum: type[IntEnum], value: int) -> IntEnum:
+    try:
+        return enum(value)
+    except ValueError:
+        raise FrameError(f"{name}={value!r} is not a known {enum.__name__}", "range") from None
+
+
+_U32 = struct.Struct("<I")
+_U32U32 = struct.Struct("<II")
+_HB = struct.Struct("<IBBB")
+
+
+@dataclass(frozen=True)
+class OdriveMessage:
+    """Base of the CANSimple messages: every one is addressed to/from one node."""
+
+    node_id: int
+
+    CMD: ClassVar[Cmd]
+    DLC: ClassVar[int]  # what encode sends (ODrive's DBC length)
+    ACCEPT_DLC: ClassVar[tuple[int, ...]]  # what decode takes
+
+    def payload(self, limits: Limits = DEFAULT_LIMITS) -> bytes:
+        raise NotImplementedError
+
+    @classmethod
+    def from_payload(cls, node_id: int, data: bytes, limits: Limits = DEFAULT_LIMITS) -> "OdriveMessage":
+        raise NotImplementedError
+
+    def encode(self, limits: Limits = DEFAULT_LIMITS) -> tuple[int, bytes]:
+        data = self.payload(limits)
+        assert len(data) == self.DLC
+        return arbitration_id(self.node_id, self.CMD), data
+
+
+@dataclass(frozen=True)
+class Heartbeat(OdriveMessage):
+    """Cyclic status from the controller (0x01, DLC 8)."""
+
+    axis_error: int = 0  # ODriveError bits
+    axis_state: int = AxisState.IDLE  # AxisState value (int: unknown future states still decode)
+    procedure_result: int = ProcedureResult.SUCCESS
+    trajectory_done: bool = False
+
+    CMD = Cmd.HEARTBEAT
+    DLC = 8
+    ACCEPT_DLC = (8,)
+
+    def payload(self, limits=DEFAULT_LIMITS):
+        return _HB.pack(
+            _uint("axis_error", self.axis_error, 32),
+            _uint("axis_state", self.axis_state, 8),
+            _uint("procedure_result", self.procedure_result, 8),
+            1 if self.trajectory_done else 0,
+        ) + b"\x00"
+
+    @classmethod
+    def from_payload(cls, node_id, data, limits=DEFAULT_LIMITS):
+        err, state, result, flags = _HB.unpack_from(data)
+        return cls(node_id, err, state, result, bool(flags & 1))
+
+    @property
+    def state(self) -> AxisState | None:
+        try:
+            return AxisState(self.axis_state)
+        except ValueError:
+            return None
+
+
+@dataclass(frozen=True)
+class Estop(OdriveMessage):
+    """ODrive's own e-stop (0x02, DLC 0): the axis disarms with ESTOP_REQUESTED."""
+
+    CMD = Cmd.ESTOP
+    DLC = 0
+    ACCEPT_DLC = (0,)
+
+    def payload(self, limits=DEFAULT_LIMITS):
+        return b""
+
+    @classmethod
+    def from_payload(cls, node_id, data, limits=DEFAULT_LIMITS):
+        return cls(node_id)
+
+
+@dataclass(frozen=True)
+class GetError(OdriveMessage):
+    """0x03 (0.6 meaning): active error bits and the bits that caused the last disarm."""
+
+    active_errors: int = 0
+    disarm_reason: int = 0
+
+    CMD = Cmd.GET_ERROR
+    DLC = 8
+    ACCEPT_DLC = (8,)
+
+    def payload(self, limits=DEFAULT_LIMITS):
+        return _U32U32.pack(_uint("active_errors", self.active_errors, 32), _uint("disarm_reason", self.disarm_reason, 32))
+
+    @classmethod
+    def from_payload(cls, node_id, data, limits=DEFAULT_LIMITS):
+        return cls(node_id, *_U32U32.unpack_from(data))
+
+
+@dataclass(frozen=True)
+class SetAxisState(OdriveMessage):
+    """0x07: request an axis state (u32 in bytes 0-3)."""
+
+    requested_state: int = AxisState.IDLE
+
+    CMD = Cmd.SET_AXIS_STATE
+    DLC = 8
+    ACCEPT_DLC = (4, 8)
+
+    def payload(self, limits=DEFAULT_LIMITS):
+        state = _enum("requested_state", AxisState, _uint("requested_state", int(self.requested_state), 32))
+        return _U32.pack(state) + bytes(4)
+
+    @classmethod
+    def from_payload(cls, node_id, data, limits=DEFAULT_LIMITS):
+        (state,) = _U32.unpack_from(data)
+        return cls(node_id, _enum("requested_state", AxisState, state))
+
+
+@dataclass(frozen=True)
+class GetEncoderEstimates(OdriveMessage):
+    """0x09: motor position [rev] and velocity [rev/s], f32 each."""
+
+    pos_rev: float = 0.0
+    vel_rev_s: float = 0.0
+
+    CMD = Cmd.GET_ENCODER_ESTIMATES
+    DLC = 8
+    ACCEPT_DLC = (8,)
+
+    @staticmethod
+    def _check(vel: float, limits: Limits) -> None:
+        _range("vel_rev_s", vel, -limits.vel_abs_max, limits.vel_abs_max)
+
+    def payload(self, limits=DEFAULT_LIMITS):
+        p, _ = _wire("pos_rev", self.pos_rev)
+        v, vel = _wire("vel_rev_s", self.vel_rev_s)
+        self._check(vel, limits)
+        return p + v
+
+    @classmethod
+    def from_payload(cls, node_id, data, limits=DEFAULT_LIMITS):
+        msg = cls(node_id, unpack_f32("pos_rev", data, 0), unpack_f32("vel_rev_s", data, 4))
+        cls._check(msg.vel_rev_s, limits)
+        return msg
+
+
+@dataclass(frozen=True)
+class SetControllerMode(OdriveMessage):
+    """0x0B: control mode and input mode (u32 each). Torque drive = (TORQUE_CONTROL, PASSTHROUGH)."""
+
+    control_mode: int = ControlMode.TORQUE_CONTROL
+    input_mode: int = InputMode.PASSTHROUGH
+
+    CMD = Cmd.SET_CONTROLLER_MODE
+    DLC = 8
+    ACCEPT_DLC = (8,)
+
+    def payload(self, limits=DEFAULT_LIMITS):
+        cm = _enum("control_mode", ControlMode, _uint("control_mode", int(self.control_mode), 32))
+        im = _enum("input_mode", InputMode, _uint("input_mode", int(self.input_mode), 32))
+        return _U32U32.pack(cm, im)
+
+    @classmethod
+    def from_payload(cls, node_id, data, limits=DEFAULT_LIMITS):
+        cm, im = _U32U32.unpack_from(data)
+        return cls(node_id, _enum("control_mode", ControlMode, cm), _enum("input_mode", InputMode, im))
+
+
+@dataclass(frozen=True)
+class SetInputTorque(OdriveMessage):
+    """0x0E: motor torque setpoint [N m], f32 in bytes 0-3, bytes 4-7 zero."""
+
+    torque_nm: float = 0.0
+
+    CMD = Cmd.SET_INPUT_TORQUE
+    DLC = 8
+    ACCEPT_DLC = (4, 8)
+
+    @staticmethod
+    def _check(torque: float, limits: Limits) -> None:
+        _range("torque_nm", torque, -limits.torque_abs_max, limits.torque_abs_max)
+
+    def payload(self, limits=DEFAULT_LIMITS):
+        data, t = _wire("torque_nm", self.torque_nm)
+        self._check(t, limits)
+        return data + bytes(4)
+
+    @classmethod
+    def from_payload(cls, node_id, data, limits=DEFAULT_LIMITS):
+        t = unpack_f32("torque_nm", data, 0)
+        cls._check(t, limits)
+        return cls(node_id, t)
+
+
+@dataclass(frozen=True)
+class GetBusVoltageCurrent(OdriveMessage):
+    """0x17: DC bus voltage [V] and current [A], f32 each."""
+
+    voltage_v: float = 0.0
+    current_a: float = 0.0
+
+    CMD = Cmd.GET_BUS_VOLTAGE_CURRENT
+    DLC = 8
+    ACCEPT_DLC = (8,)
+
+    @staticmethod
+    def _check(v: float, i: float, limits: Limits) -> None:
+        _range("voltage_v", v, 0.0, limits.bus_voltage_max)
+        _range("current_a", i, -limits.bus_current_abs_max, limits.bus_current_abs_max)
+
+    def payload(self, limits=DEFAULT_LIMITS):
+        dv, v = _wire("voltage_v", self.voltage_v)
+        di, i = _wire("current_a", self.current_a)
+        self._check(v, i, limits)
+        return dv + di
+
+    @classmethod
+    def from_payload(cls, node_id, data, limits=DEFAULT_LIMITS):
+        v, i = unpack_f32("voltage_v", data, 0), unpack_f32("current_a", data, 4)
+        cls._check(v, i, limits)
+        return cls(node_id, v, i)
+
+
+@dataclass(frozen=True)
+class ClearErrors(OdriveMessage):
+    """0x18: clear errors (and leave ESTOP/disarm); u8 identify, DLC 1."""
+
+    identify: int = 0
+
+    CMD = Cmd.CLEAR_ERRORS
+    DLC = 1
+    ACCEPT_DLC = (0, 1)
+
+    def payload(self, limits=DEFAULT_LIMITS):
+        return bytes([_uint("identify", self.identify, 8)])
+
+    @classmethod
+    def from_payload(cls, node_id, data, limits=DEFAULT_LIMITS):
+        return cls(node_id, data[0] if data else 0)
+
+
+@dataclass(frozen=True)
+class GetTorques(OdriveMessage):
+    """0x1C (0.6 meaning): torque target and estimate [N m], f32 each."""
+
+    target_nm: float = 0.0
+    estimate_nm: float = 0.0
+
+    CMD = Cmd.GET_TORQUES
+    DLC = 8
+    ACCEPT_DLC = (8,)
+
+    @staticmethod
+    def _check(target: float, estimate: float, limits: Limits) -> None:
+        _range("target_nm", target, -limits.torque_abs_max, limits.torque_abs_max)
+        _range("estimate_nm", estimate, -limits.torque_estimate_abs_max, limits.torque_estimate_abs_max)
+
+    def payload(self, limits=DEFAULT_LIMITS):
+        dt, t = _wire("target_nm", self.target_nm)
+        de, e = _wire("estimate_nm", self.estimate_nm)
+        self._check(t, e, limits)
+        return dt + de
+
+    @classmethod
+    def from_payload(cls, node_id, data, limits=DEFAULT_LIMITS):
+        t, e = unpack_f32("target_nm", data, 0), unpack_f32("estimate_nm", data, 4)
+        cls._check(t, e, limits)
+        return cls(node_id, t, e)
+
+
+MESSAGE_TYPES: dict[int, type[OdriveMessage]] = {
+    cls.CMD: cls
+    for cls in (
+        Heartbeat,
+        Estop,
+        GetError,
+        SetAxisState,
+        GetEncoderEstimates,
+        SetControllerMode,
+        SetInputTorque,
+        GetBusVoltageCurrent,
+        ClearErrors,
+        GetTorques,
+    )
+}
+
+
+def decode_odrive(arbitration_id: int, data: bytes, node_ids=DEFAULT_NODE_IDS, limits: Limits = DEFAULT_LIMITS) -> OdriveMessage:
+    """Decode one CANSimple frame addressed to/from a configured node."""
+    node_id, cmd = split_id(arbitration_id)
+    if node_id not in node_ids:
+        raise FrameError(f"id 0x{arbitration_id:03X}: node {node_id} not configured (nodes {tuple(node_ids)})", "unknown_id")
+    cls = MESSAGE_TYPES.get(cmd)
+    if cls is None:
+        raise FrameError(f"id 0x{arbitration_id:03X}: cmd 0x{cmd:02X} not in this bus' CANSimple set", "unknown_id")
+    check_dlc(cls.__name__, data, cls.ACCEPT_DLC)
+    return cls.from_payload(node_id, bytes(data), limits)
+
+
+# --- drive-train mapping (pure; floats or numpy arrays) -----------------------
+#
+# Convention: the motor turns gear_ratio times faster than the wheel, so
+# wheel torque = gear_ratio * motor torque (losses neglected), and
+# direction = +1 if positive motor rotation drives the wheel forward, -1 if
+# the motor is mounted mirrored (typically the right-hand side).
+
+
+def _check_drive(gear_ratio, direction) -> None:
+    g = np.asarray(gear_ratio, dtype=float)
+    d = np.asarray(direction, dtype=float)
+    if not (np.all(np.isfinite(g)) and np.all(g > 0)):
+        raise ValueError(f"gear_ratio must be finite and > 0, got {gear_ratio!r}")
+    if not np.all(np.abs(d) == 1.0):
+        raise ValueError(f"direction must be +1 or -1, got {direction!r}")
+
+
+def wheel_to_motor_torque(tau_wheel, gear_ratio, direction):
+    """Motor torque on the bus [N m] = wheel torque / gear_ratio * direction."""
+    _check_drive(gear_ratio, direction)
+    return tau_wheel / gear_ratio * direction
+
+
+def motor_to_wheel_torque(tau_motor, gear_ratio, direction):
+    """Inverse of :func:`wheel_to_motor_torque` (direction is its own inverse)."""
+    _check_drive(gear_ratio, direction)
+    return tau_motor * gear_ratio * direction
+
+
+def wheel_to_motor_velocity(omega_wheel, gear_ratio, direction):
+    """Wheel speed [rad/s] -> motor speed on the bus [rev/s]."""
+    _check_drive(gear_ratio, direction)
+    return omega_wheel * gear_ratio * direction / (2.0 * math.pi)
+
+
+def motor_to_wheel_velocity(vel_motor_rev_s, gear_ratio, direction):
+    """Motor speed on the bus [rev/s] -> wheel speed [rad/s]."""
+    _check_drive(gear_ratio, direction)
+    return vel_motor_rev_s * (2.0 * math.pi) / gear_ratio * direction
+
+
+def motor_to_wheel_angle(pos_motor_rev, gear_ratio, direction):
+    """Motor position on the bus [rev] -> wheel angle [rad]."""
+    return motor_to_wheel_velocity(pos_motor_rev, gear_ratio, direction)
