@@ -96,3 +96,16 @@ def test_batch_matches_scalar():
     b = model.rk4_step_batch(P, xs, tc, 1e-3)
     for i in range(20):
         np.testing.assert_allclose(b[i], model.rk4_step(P, xs[i], tc[i], 1e-3), atol=1e-12)
+
+
+def test_flat_kernel_matches_reference_functions():
+    """The flat hot-path derivative equals the term-by-term functions."""
+    rng = np.random.default_rng(1)
+    for _ in range(50):
+        x = list(rng.normal(size=10) * [1, 1, 3, 2, 1, 3, 0.6, 0.6, 0.6, 0.6])
+        tc = list(rng.normal(size=4))
+        d = model.derivatives(P, x, tc)
+        du, dv, dr, _, _ = model.body_accel(P, x[3], x[4], x[5], x[6:10])
+        ref = [x[3] * math.cos(x[2]) - x[4] * math.sin(x[2]), x[3] * math.sin(x[2]) + x[4] * math.cos(x[2]),
+               x[5], du, dv, dr] + [model.motor_rate(P, x[6 + i], tc[i]) for i in range(4)]
+        np.testing.assert_allclose(d, ref, rtol=1e-12, atol=1e-12)

@@ -73,39 +73,111 @@ def motor_rate(p: VehicleParams, tau: float, tau_cmd: float) -> float:
 
 def derivatives(p: VehicleParams, x: Sequence[float], tau_cmd: Sequence[float]) -> list[float]:
     """dx/dt of the full 10-state model."""
-    _, _, psi, u, v, r = x[0], x[1], x[2], x[3], x[4], x[5]
-    tau = x[6:10]
-    du, dv, dr, _, _ = body_accel(p, u, v, r, tau)
-    c, s = math.cos(psi), math.sin(psi)
-    return [
-        u * c - v * s,
-        u * s + v * c,
-        r,
-        du,
-        dv,
-        dr,
-        motor_rate(p, tau[0], tau_cmd[0]),
-        motor_rate(p, tau[1], tau_cmd[1]),
-        motor_rate(p, tau[2], tau_cmd[2]),
-        motor_rate(p, tau[3], tau_cmd[3]),
-    ]
+    return _kernel(p)[0](x, tau_cmd)
 
 
 def rk4_step(p: VehicleParams, x: Sequence[float], tau_cmd: Sequence[float], dt: float) -> list[float]:
     """One fixed RK4 step; torques are clipped to |tau| <= tau_max afterwards (motor_limit)."""
-    k1 = derivatives(p, x, tau_cmd)
-    x2 = [x[i] + 0.5 * dt * k1[i] for i in range(N_STATE)]
-    k2 = derivatives(p, x2, tau_cmd)
-    x3 = [x[i] + 0.5 * dt * k2[i] for i in range(N_STATE)]
-    k3 = derivatives(p, x3, tau_cmd)
-    x4 = [x[i] + dt * k3[i] for i in range(N_STATE)]
-    k4 = derivatives(p, x4, tau_cmd)
-    h = dt / 6.0
-    out = [x[i] + h * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]) for i in range(N_STATE)]
-    tm = p.tau_max
-    for i in range(6, 10):
-        out[i] = _sat(out[i], tm)
-    return out
+    return _kernel(p)[1](x, tau_cmd, dt)
+
+
+_KERNELS: dict = {}
+
+
+def _kernel(p: VehicleParams):
+    """Derivative and RK4 closures with every parameter bound to a local.
+
+    The lockstep target (>= 20x real time with a 1 kHz plant) leaves ~50 us
+    per plant step for everything; attribute lookups and helper calls in the
+    four-wheel loop cost more than the arithmetic, so the hot path is written
+    out flat here. Its result is identical to tire_forces/body_accel/
+    motor_rate (tests/test_model.py checks it).
+    """
+    k = _KERNELS.get(p)
+    if k is not None:
+        return k
+    fmax = p.mu * p.Fz
+    fxmax = p.eta * fmax
+    fmax2 = fmax * fmax
+    inv_rw = 1.0 / p.Rw
+    ca = p.C_alpha
+    veps = p.v_eps
+    inv_m = 1.0 / p.m
+    inv_iz = 1.0 / p.Iz
+    (x1, y1), (x2, y2), (x3, y3), (x4, y4) = p.wheel_xy
+    tmax = p.tau_max
+    inv_tm = 1.0 / p.T_m
+    rmax = p.taudot_max
+    atan2 = math.atan2
+    sqrt = math.sqrt
+    cos = math.cos
+    sin = math.sin
+
+    def wheel(ui, vi, tau):
+        a = ui if ui >= 0.0 else -ui
+        alpha = atan2(vi, a if a > veps else veps)
+        fx = tau * inv_rw
+        if fx > fxmax:
+            fx = fxmax
+        elif fx < -fxmax:
+            fx = -fxmax
+        c2 = fmax2 - fx * fx
+        cap = sqrt(c2) if c2 > 0.0 else 0.0
+        fy = -ca * alpha
+        if fy > cap:
+            fy = cap
+        elif fy < -cap:
+            fy = -cap
+        return fx, fy
+
+    def mrate(tau, tc):
+        if tc > tmax:
+            tc = tmax
+        elif tc < -tmax:
+            tc = -tmax
+        d = (tc - tau) * inv_tm
+        return rmax if d > rmax else (-rmax if d < -rmax else d)
+
+    def deriv(x, tc):
+        psi, u, v, r = x[2], x[3], x[4], x[5]
+        t1, t2, t3, t4 = x[6], x[7], x[8], x[9]
+        fx1, fy1 = wheel(u - r * y1, v + r * x1, t1)
+        fx2, fy2 = wheel(u - r * y2, v + r * x2, t2)
+        fx3, fy3 = wheel(u - r * y3, v + r * x3, t3)
+        fx4, fy4 = wheel(u - r * y4, v + r * x4, t4)
+        mz = x1 * fy1 - y1 * fx1 + x2 * fy2 - y2 * fx2 + x3 * fy3 - y3 * fx3 + x4 * fy4 - y4 * fx4
+        c, s = cos(psi), sin(psi)
+        return [
+            u * c - v * s,
+            u * s + v * c,
+            r,
+            (fx1 + fx2 + fx3 + fx4) * inv_m + v * r,
+            (fy1 + fy2 + fy3 + fy4) * inv_m - u * r,
+            mz * inv_iz,
+            mrate(t1, tc[0]),
+            mrate(t2, tc[1]),
+            mrate(t3, tc[2]),
+            mrate(t4, tc[3]),
+        ]
+
+    def rk4(x, tc, dt):
+        h2 = 0.5 * dt
+        k1 = deriv(x, tc)
+        k2 = deriv([a + h2 * b for a, b in zip(x, k1)], tc)
+        k3 = deriv([a + h2 * b for a, b in zip(x, k2)], tc)
+        k4 = deriv([a + dt * b for a, b in zip(x, k3)], tc)
+        h6 = dt / 6.0
+        out = [a + h6 * (b1 + 2.0 * b2 + 2.0 * b3 + b4) for a, b1, b2, b3, b4 in zip(x, k1, k2, k3, k4)]
+        for i in range(6, 10):
+            t = out[i]
+            if t > tmax:
+                out[i] = tmax
+            elif t < -tmax:
+                out[i] = -tmax
+        return out
+
+    _KERNELS[p] = (deriv, rk4)
+    return deriv, rk4
 
 
 def sideslip(u: float, v: float) -> float:

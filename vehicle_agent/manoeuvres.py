@@ -1,0 +1,93 @@
+"""The paper's two manoeuvres as controller plans, built from controller_params.toml.
+
+The equilibrium torques are solved when a plan is built (offline with respect
+to the control loop: the agent builds plans at start-up, never inside a
+control period), and the mirrored hold of a figure-eight reuses the mirror of
+the first solution, as the paper suggests.
+"""
+from __future__ import annotations
+
+import math
+import sys
+from dataclasses import fields, replace
+from functools import lru_cache
+from pathlib import Path
+from typing import Any
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+from . import equilibrium
+from .controller import ControllerParams, Gains, Plan, Pulse, Segment
+from .params import SIM, VehicleParams
+
+DEFAULT_PARAMS_FILE = Path(__file__).with_name("controller_params.toml")
+MANOEUVRES = ("circle", "figure-eight")
+
+
+class ParamsError(ValueError):
+    """The controller parameter file is missing a key or has a bad value."""
+
+
+def load_params_file(path: str | Path | None = None) -> dict[str, Any]:
+    p = Path(path) if path else DEFAULT_PARAMS_FILE
+    try:
+        with open(p, "rb") as f:
+            return tomllib.load(f)
+    except (OSError, tomllib.TOMLDecodeError) as e:
+        raise ParamsError(f"cannot read controller parameters {p}: {e}") from None
+
+
+def _build(cls, d: dict, where: str):
+    known = {f.name for f in fields(cls)}
+    extra = set(d) - known
+    if extra:
+        raise ParamsError(f"unknown keys in [{where}]: {', '.join(sorted(extra))}")
+    try:
+        return cls(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items()})
+    except TypeError as e:
+        raise ParamsError(f"[{where}]: {e}") from None
+
+
+def controller_params(cfg: dict | None = None, p: VehicleParams = SIM) -> ControllerParams:
+    cfg = cfg or load_params_file()
+    c = dict(cfg.get("controller", {}))
+    cp = _build(ControllerParams, c, "controller")
+    return replace(cp, tau_max=min(cp.tau_max, p.tau_max))
+
+
+@lru_cache(maxsize=64)
+def _tau_star(u: float, beta: float, r: float, p: VehicleParams):
+    return equilibrium.solve(u, beta, r, p).tau
+
+
+def plan(name: str, cfg: dict | None = None, p: VehicleParams = SIM, **over) -> Plan:
+    """Build a manoeuvre plan; `over` overrides keys of its [name] table (e.g. hold_s)."""
+    if name not in MANOEUVRES:
+        raise ValueError(f"unknown manoeuvre {name!r}; known: {', '.join(MANOEUVRES)}")
+    cfg = cfg or load_params_file()
+    try:
+        m = {**cfg[name], **over}
+        gains = _build(Gains, dict(m.get("gains", {})), f"{name}.gains")
+        pulse = _build(Pulse, dict(m.get("pulse", {})), f"{name}.pulse")
+        u, beta, r = float(m["u"]), math.radians(float(m["beta_deg"])), float(m["r"])
+        w_u, w_r = tuple(m["w_u"]), tuple(m["w_r"])
+        accel_s, pulse_s, hold_s, stop_s = (float(m[k]) for k in ("accel_s", "pulse_s", "hold_s", "stop_s"))
+    except KeyError as e:
+        raise ParamsError(f"[{name}] is missing {e}") from None
+    tau = _tau_star(u, beta, r, p)
+    hold = dict(w_u=w_u, w_r=w_r, gains=gains)
+    segs = [
+        Segment("accelerate", accel_s, u=u),
+        Segment("pulse", pulse_s, u=u, beta=beta, r=r, pulse=pulse),
+        Segment("hold", hold_s, u=u, beta=beta, r=r, tau_star=tau, **hold),
+    ]
+    if name == "figure-eight":
+        segs += [
+            Segment("pulse", pulse_s, u=u, beta=-beta, r=-r, pulse=pulse),
+            Segment("hold", hold_s, u=u, beta=-beta, r=-r, tau_star=equilibrium.mirror_tau(tau), **hold),
+        ]
+    segs.append(Segment("stop", stop_s))
+    return Plan(name, tuple(segs))
