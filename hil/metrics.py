@@ -36,6 +36,11 @@ class RunSeries:
     r: np.ndarray
     tau: np.ndarray  # (N, 4) actual
     tau_cmd: np.ndarray  # (N, 4)
+    X: np.ndarray | None = None
+    Y: np.ndarray | None = None
+    beta_est: np.ndarray | None = None  # the agent's UKF estimate, NaN where missing
+    beta_std: np.ndarray | None = None
+    beta_int: np.ndarray | None = None  # the paper's integrator
 
 
 def hold_mask(t: np.ndarray, phase: list[str], window_s: float) -> np.ndarray:
@@ -80,6 +85,23 @@ def table(s: RunSeries, window_s: float = DEFAULT_WINDOW_S) -> dict:
         "window_s": window_s,
         "hold_samples": int(m.sum()),
     }
+
+
+def estimator_errors(s: RunSeries, window_s: float = DEFAULT_WINDOW_S) -> dict:
+    """beta estimate vs truth, over the whole run (where the estimate exists) and over the holds."""
+    out = {}
+    m_hold = hold_mask(s.t, s.phase, window_s)
+    for name, est in (("beta_est", s.beta_est), ("beta_int", s.beta_int)):
+        if est is None:
+            continue
+        e = np.degrees(_wrap(est - s.beta))
+        ok = np.isfinite(e)
+        if ok.any():
+            out[f"{name}_rmse_deg"] = float(np.sqrt(np.mean(e[ok] ** 2)))
+        oh = ok & m_hold
+        if oh.any():
+            out[f"{name}_hold_rmse_deg"] = float(np.sqrt(np.mean(e[oh] ** 2)))
+    return out
 
 
 def meets_paper(tab: dict, scenario: str) -> list[str]:

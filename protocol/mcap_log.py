@@ -97,7 +97,12 @@ class McapLogWriter:
         background_flush: bool = True,
         fsync: bool = False,
         library: str = "drift-hil protocol.mcap_log",
+        clock: Optional[Any] = None,
     ):
+        """clock: seconds source for the chunk interval (default time.monotonic).
+        A lockstep run passes its simulated clock with background_flush=False,
+        so chunk boundaries -- and so the file's bytes -- depend only on the
+        seed, never on the host's speed."""
         if chunk_size_bytes <= 0:
             raise McapLogError(f"chunk_size_bytes must be > 0, got {chunk_size_bytes}")
         if not max_chunk_interval_s > 0:
@@ -106,6 +111,7 @@ class McapLogWriter:
         self.chunk_size_bytes = int(chunk_size_bytes)
         self.max_chunk_interval_s = float(max_chunk_interval_s)
         self._fsync = fsync
+        self._now = clock or time.monotonic
         self._lock = threading.Lock()
         self._file = open(self.path, "wb")
         # The mcap Writer's own size trigger is disabled (huge chunk_size):
@@ -184,7 +190,7 @@ class McapLogWriter:
             elif entry[1] != schema_name:
                 raise McapLogError(f"{topic}: already registered with schema {entry[1]!r}, not {schema_name!r}")
             if self._chunk_messages == 0:
-                self._chunk_opened = time.monotonic()
+                self._chunk_opened = self._now()
             try:
                 self._w.add_message(entry[0], log_time, data, pub, sequence & 0xFFFFFFFF)
             except Exception as e:  # pragma: no cover - I/O failure
@@ -194,7 +200,7 @@ class McapLogWriter:
             self._chunk_messages += 1
             self._chunk_bytes += len(data) + _MESSAGE_OVERHEAD
             if (self._chunk_bytes >= self.chunk_size_bytes
-                    or time.monotonic() - self._chunk_opened >= self.max_chunk_interval_s):
+                    or self._now() - self._chunk_opened >= self.max_chunk_interval_s):
                 self._end_chunk()
 
     def write_message(self, topic: str, msg: "_messages.Message", log_time_ns: int,
@@ -299,7 +305,7 @@ class McapLogWriter:
             with self._lock:
                 if self._closed or self._error is not None:
                     return
-                if self._chunk_messages and time.monotonic() - self._chunk_opened >= self.max_chunk_interval_s:
+                if self._chunk_messages and self._now() - self._chunk_opened >= self.max_chunk_interval_s:
                     try:
                         self._end_chunk()
                     except Exception:

@@ -1,0 +1,79 @@
+"""`hil`: the virtual car's command line (simulate, run over CAN, report, replay, faults, demo)."""
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def _progress(t: float, total: float) -> None:
+    print(f"  sim t = {t:5.1f} / {total:.1f} s", file=sys.stderr, flush=True)
+
+
+def cmd_sim(a) -> int:
+    from .report import report
+    from .sim_run import run_sim
+
+    print(f"hil sim {a.scenario}: seed {a.seed}, noise {'on' if a.noise == 'on' else 'off'} -> {a.out}",
+          file=sys.stderr)
+    run_sim(a.scenario, a.out, seed=a.seed, noise=a.noise == "on", vehicle_id=a.vehicle,
+            control_hz=a.control_hz, progress=None if a.quiet else _progress)
+    if not a.quiet:
+        print(report(a.out)[0])
+    return 0
+
+
+def cmd_report(a) -> int:
+    from protocol.mcap_log import McapLogError
+
+    from .report import report
+
+    try:
+        text, _ = report(a.log, window_s=a.window, as_json=a.json, plot_out=a.plot, vehicle_id=a.vehicle)
+    except (ValueError, McapLogError, OSError) as e:
+        print(f"hil report: {e}", file=sys.stderr)
+        return 1
+    print(text)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="hil", description="The drift-hil virtual car: a plant model of the paper's "
+                                 "steering-free 4WID car, its motor controllers and IMU on a CAN bus.")
+    sub = ap.add_subparsers(dest="cmd", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("sim", help="lockstep simulation without CAN (controller + plant), written to MCAP",
+                       description="Run a manoeuvre in lockstep (plant 1 kHz, controller 200 Hz) faster than real "
+                       "time and write an MCAP log; prints the paper's error table.")
+    p.add_argument("scenario", choices=["circle", "figure-eight"], help="manoeuvre to fly")
+    p.add_argument("--seed", type=int, default=0, help="noise seed (same seed -> byte-identical log)")
+    p.add_argument("--out", default="run.mcap", help="MCAP log to write (default run.mcap)")
+    p.add_argument("--noise", choices=["on", "off"], default="on", help="sensor noise (default on)")
+    p.add_argument("--vehicle", default="car0", help="vehicle id in the log's topics (default car0)")
+    p.add_argument("--control-hz", type=int, default=200, help="controller rate (default 200; plant runs at 1 kHz)")
+    p.add_argument("--quiet", action="store_true", help="no progress and no table")
+    p.set_defaults(func=cmd_sim)
+
+    p = sub.add_parser("report", help="the paper's error table (and a plot) for a logged run",
+                       description="Read a HIL MCAP log and print max/RMSE of yaw-rate, sideslip and velocity "
+                       "error over the hold phases, and commanded-vs-actual torque per wheel.")
+    p.add_argument("log", help="MCAP file written by hil sim / hil run / ground-station")
+    p.add_argument("--json", action="store_true", help="one JSON object instead of the table")
+    p.add_argument("--plot", metavar="PNG", help="also draw r/beta/u vs reference, torques and trajectory")
+    p.add_argument("--window", type=float, default=1.0, help="settling window excluded after each hold start [s]")
+    p.add_argument("--vehicle", default=None, help="vehicle id to report (default: the only one in the log)")
+    p.set_defaults(func=cmd_report)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = build_parser()
+    a = ap.parse_args(argv)
+    try:
+        return a.func(a)
+    except KeyboardInterrupt:
+        print("hil: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
