@@ -36,6 +36,47 @@ def cmd_report(a) -> int:
     return 0
 
 
+def _plant_params(a):
+    from vehicle_agent.params import SIM
+
+    kw = {}
+    if a.plant_mu is not None:
+        kw["mu"] = a.plant_mu
+    if a.plant_calpha is not None:
+        kw["C_alpha"] = a.plant_calpha
+    return SIM.with_(**kw) if kw else None
+
+
+def cmd_run(a) -> int:
+    from .can_lockstep import LockstepRun, RunConfig
+    from .report import report
+
+    try:
+        faults = [_parse_fault(f) for f in a.fault]
+    except ValueError as e:
+        print(f"hil run: {e}", file=sys.stderr)
+        return 2
+    rc = RunConfig(scenario=a.scenario, seed=a.seed, vehicle_id=a.vehicle, control_hz=a.control_hz, imu=a.imu,
+                   imu_latency_s=a.imu_latency_ms * 1e-3, plant_params=_plant_params(a), estimator=a.estimator,
+                   bus_interface=a.bus, faults=faults)
+    print(f"hil run {a.scenario}: seed {a.seed}, imu {a.imu}, bus {a.bus}, estimator {a.estimator} -> {a.out}",
+          file=sys.stderr)
+    run = LockstepRun(rc, out=a.out, progress=None if a.quiet else _progress)
+    replies = run.run()
+    for verb, ok, why in replies:
+        if not ok:
+            print(f"  command {verb} refused: {why}", file=sys.stderr)
+    if not a.quiet:
+        print(report(a.out)[0])
+    return 0
+
+
+def _parse_fault(spec: str):
+    from .faults import parse_fault
+
+    return parse_fault(spec)
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="hil", description="The drift-hil virtual car: a plant model of the paper's "
                                  "steering-free 4WID car, its motor controllers and IMU on a CAN bus.")
@@ -52,6 +93,31 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--control-hz", type=int, default=200, help="controller rate (default 200; plant runs at 1 kHz)")
     p.add_argument("--quiet", action="store_true", help="no progress and no table")
     p.set_defaults(func=cmd_sim)
+
+    p = sub.add_parser("run", help="the agent's real loop and the virtual car over CAN frames, in lockstep",
+                       description="Run a manoeuvre with the vehicle agent's control loop and the emulated motor "
+                       "controllers and IMU exchanging real CAN frames on an in-process bus, on one simulated "
+                       "clock. Logs truth, telemetry and every CAN frame to MCAP; prints the paper's table.")
+    p.add_argument("scenario", choices=["circle", "figure-eight"], help="manoeuvre to fly")
+    p.add_argument("--seed", type=int, default=0, help="noise seed (same seed -> byte-identical log)")
+    p.add_argument("--out", default="run.mcap", help="MCAP log to write (default run.mcap)")
+    p.add_argument("--vehicle", default="car0", help="vehicle id (default car0)")
+    p.add_argument("--control-hz", type=int, default=200, help="agent control rate (default 200)")
+    p.add_argument("--imu", choices=["ideal", "default", "realistic"], default="default",
+                   help="IMU model: ideal (quantisation only), default (white noise), realistic (+ turn-on "
+                   "bias and bias random walk)")
+    p.add_argument("--imu-latency-ms", type=float, default=0.0, help="delay on every IMU sample [ms]")
+    p.add_argument("--plant-mu", type=float, default=None, help="truth plant friction (agent keeps 0.85)")
+    p.add_argument("--plant-calpha", type=float, default=None, help="truth plant cornering stiffness [N/rad] "
+                   "(agent keeps 46)")
+    p.add_argument("--estimator", choices=["ukf", "none"], default="ukf", help="agent's sideslip estimator")
+    p.add_argument("--bus", choices=["lockstep", "virtual"], default="lockstep",
+                   help="python-can interface: lockstep (no threads, fast) or virtual (python-can's)")
+    p.add_argument("--fault", action="append", default=[], metavar="KIND@SECONDS",
+                   help="inject a fault (repeatable): link-loss, imu-stale, imu-garbage, motor-error:<wheel>, "
+                   "motor-heartbeat-loss:<wheel>, can-fuzz, agent-stall, estop-zenoh, estop-can")
+    p.add_argument("--quiet", action="store_true", help="no progress and no table")
+    p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("report", help="the paper's error table (and a plot) for a logged run",
                        description="Read a HIL MCAP log and print max/RMSE of yaw-rate, sideslip and velocity "

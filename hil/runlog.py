@@ -31,6 +31,7 @@ class RunLog:
         self._seq: dict[str, int] = {}
         self.k_truth = keys.hil_truth_key(self.vid)
         self.k_pose = keys.hil_foxglove_topic(self.vid, "pose")
+        self.k_frames = keys.can_frames_key(self.vid)
 
     def seq(self, topic: str) -> int:
         s = self._seq.get(topic, 0)
@@ -49,6 +50,19 @@ class RunLog:
                          beta=math.atan2(x[4], x[3]), tau=list(x[6:10]), tau_cmd=list(tau_cmd))
         self.put(self.k_truth, m)
         self.w.write(self.k_pose, "foxglove.PoseInFrame", None, msg.pose_in_frame(t_ns, x[0], x[1], x[2]), t_ns)
+
+    def can_frame(self, t_ns: int, aid: int, data: bytes, direction: str, err: bool = False) -> None:
+        """One raw frame on `can/<vid>/frames`.
+
+        Written as pre-encoded JSON: ~3000 frames per simulated second made
+        the generic encoder a quarter of the lockstep run. The bytes are what
+        protocol.messages.CanFrame.encode() produces (tests/test_hil_run.py
+        checks they decode to the same message)."""
+        seq = self.seq(self.k_frames)
+        e = ',"err":true}' if err else "}"
+        payload = (f'{{"t_ns":{t_ns},"seq":{seq},"id":{aid},"dlc":{len(data)},"data":"{data.hex()}",'
+                   f'"dir":"{direction}"{e}').encode()
+        self.w.write(self.k_frames, "drift.CanFrame", None, payload, t_ns, sequence=seq)
 
     def close(self) -> None:
         self.w.close()

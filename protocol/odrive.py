@@ -595,6 +595,14 @@ def decode_odrive(arbitration_id: int, data: bytes, node_ids=DEFAULT_NODE_IDS, l
 
 
 def _check_drive(gear_ratio, direction) -> None:
+    # Scalars are the per-frame hot path (several calls per wheel per control
+    # period): check them without numpy, which costs ~20 us a call.
+    if type(gear_ratio) in (float, int) and type(direction) in (float, int):
+        if not (math.isfinite(gear_ratio) and gear_ratio > 0):
+            raise ValueError(f"gear_ratio must be finite and > 0, got {gear_ratio!r}")
+        if direction not in (1, -1):
+            raise ValueError(f"direction must be +1 or -1, got {direction!r}")
+        return
     g = np.asarray(gear_ratio, dtype=float)
     d = np.asarray(direction, dtype=float)
     if not (np.all(np.isfinite(g)) and np.all(g > 0)):

@@ -1,0 +1,161 @@
+"""`hil run`: the agent's real loop and the virtual car exchanging CAN frames, in lockstep.
+
+Both sides share one simulated clock and a python-can bus (`virtual` by
+default). The plant steps at 1 kHz; every control period the agent's
+`step()` runs exactly as it does on the car. Commands and ground-station
+heartbeats go through the agent's link interface (a local link: the same
+handler a Zenoh query reaches), so a missing heartbeat is a real link loss.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Callable, Optional
+
+import can
+
+from protocol import messages as msg
+from vehicle_agent.can_io import CanIO
+from vehicle_agent.clock import SimClock
+from vehicle_agent.loop import Agent, AgentConfig
+from vehicle_agent.odrive_driver import ODriveDriver
+from vehicle_agent.params import SIM, VehicleParams
+
+from .imu_emu import ImuEmuConfig
+from .runlog import RunLog
+from .virtual_car import CarConfig, VirtualCar
+
+
+class _Pending:
+    def __init__(self, cmd: msg.Command, sink: list):
+        self.cmd = cmd
+        self._sink = sink
+
+    def reply(self, accepted: bool, reason: str) -> None:
+        self._sink.append((self.cmd.verb, accepted, reason))
+
+
+class LockstepLink:
+    """The agent's link in lockstep: commands are queued by the scenario, telemetry goes to the log."""
+
+    def __init__(self, on_publish: Callable[[msg.Message], None]):
+        self.on_publish = on_publish
+        self.inbox: list[msg.Command] = []
+        self.replies: list[tuple[str, bool, str]] = []
+        self._seq = 0
+
+    def submit(self, verb: str, t: float, args: Optional[dict] = None) -> None:
+        self.inbox.append(msg.Command(t_ns=int(round(t * 1e9)), seq=self._seq, verb=verb, args=args or {},
+                                      sender="hil-scenario"))
+        self._seq += 1
+
+    def poll_commands(self):
+        out = [_Pending(c, self.replies) for c in self.inbox]
+        self.inbox = []
+        return out
+
+    def publish(self, m: msg.Message) -> None:
+        self.on_publish(m)
+
+    def close(self) -> None:
+        pass
+
+
+@dataclass
+class RunConfig:
+    scenario: str = "circle"
+    seed: int = 0
+    vehicle_id: str = "car0"
+    control_hz: int = 200
+    plant_hz: int = 1000
+    imu: str = "default"
+    imu_latency_s: float = 0.0
+    params: VehicleParams = SIM  # agent's model
+    plant_params: Optional[VehicleParams] = None
+    estimator: str = "ukf"
+    heartbeat_hz: float = 10.0
+    arm_at: float = 0.6  # s: after the gyro calibration window
+    start_at: float = 0.8
+    tail_s: float = 0.5  # keep logging after the manoeuvre ends
+    bus_channel: Optional[str] = None
+    bus_interface: str = "lockstep"  # or "virtual" (python-can's threaded in-process bus)
+    log_frames: bool = True
+    faults: list = field(default_factory=list)  # (kind, t) pairs, see hil.faults
+
+
+class LockstepRun:
+    def __init__(self, rc: RunConfig, out: Optional[str] = None, progress=None):
+        self.rc = rc
+        self.clock = SimClock(0.0)
+        chan = rc.bus_channel or f"lockstep-{id(self)}"
+        self.agent_bus = can.Bus(interface=rc.bus_interface, channel=chan, receive_own_messages=False)
+        self.car_bus = can.Bus(interface=rc.bus_interface, channel=chan, receive_own_messages=False)
+        self.log = RunLog(out, rc.vehicle_id, metadata={
+            "scenario": rc.scenario, "seed": rc.seed, "runner": "hil run (lockstep over CAN)", "imu": rc.imu,
+            "plant_mu": (rc.plant_params or rc.params).mu, "plant_C_alpha": (rc.plant_params or rc.params).C_alpha,
+        }) if out else None
+        plant_p = rc.plant_params or rc.params
+        self.car = VirtualCar(CarConfig(params=plant_p, plant_hz=rc.plant_hz, seed=rc.seed,
+                                        imu=ImuEmuConfig.mode(rc.imu, rc.imu_latency_s)), self.car_bus)
+        p = rc.params
+        driver = ODriveDriver(gear_ratio=p.gear_ratio, wheel_dir=p.wheel_dir, wheel_tau_max=p.tau_max)
+        self.io = CanIO(self.agent_bus, driver, tap=self._tap if (self.log and rc.log_frames) else None)
+        self.link = LockstepLink(self._on_publish)
+        self.agent = Agent(AgentConfig(vehicle_id=rc.vehicle_id, control_hz=rc.control_hz, params=p,
+                                       estimator=rc.estimator), self.io, self.link, self.clock)
+        self.progress = progress
+        self.states: list[msg.State] = []
+        self.heartbeat = True  # the scenario's ground-station heartbeat (link-loss turns it off)
+        self.agent_alive = True  # agent-stall: the agent process stops stepping (hung, or killed)
+        from .faults import FaultInjector
+
+        self.injector = FaultInjector(self, rc.faults)
+
+    def _tap(self, t: float, aid: int, data: bytes, d: str, err: bool) -> None:
+        self.log.can_frame(int(round(t * 1e9)), aid, data, d, err)
+
+    def _on_publish(self, m: msg.Message) -> None:
+        if self.log:
+            self.log.telemetry(m)
+
+    def run(self) -> list[tuple[str, bool, str]]:
+        rc = self.rc
+        plan = self.agent.plans[rc.scenario]
+        total = rc.start_at + sum(s.duration for s in plan.segments) + rc.tail_s
+        n_sub = rc.plant_hz // rc.control_hz
+        dt_p = 1.0 / rc.plant_hz
+        n_ctl = int(round(total * rc.control_hz))
+        hb_every = max(1, int(round(rc.control_hz / rc.heartbeat_hz)))
+        started = False
+        next_tick = 0.0
+        try:
+            for k in range(n_ctl):
+                t = k / rc.control_hz
+                self.clock.advance_to(t)
+                if self.heartbeat and k % hb_every == 0:
+                    self.link.submit("heartbeat", t)
+                if not started and t >= rc.arm_at - 1e-9 and k == int(round(rc.arm_at * rc.control_hz)):
+                    self.link.submit("arm", t)
+                if not started and k == int(round(rc.start_at * rc.control_hz)):
+                    self.link.submit(rc.scenario, t)
+                    started = True
+                self.injector.on_control(t)
+                if self.agent_alive:
+                    self.agent.step()
+                if self.log:
+                    x = self.car.plant.x
+                    self.log.truth(int(round(t * 1e9)), x, self.car.tau_cmd)
+                for j in range(n_sub):
+                    self.injector.on_plant(t + j * dt_p)
+                    self.car.step()
+                if self.progress and t >= next_tick:
+                    self.progress(t, total)
+                    next_tick += 5.0
+        finally:
+            if self.agent_alive:
+                self.agent.shutdown()
+            if self.log:
+                self.log.close()
+            self.agent_bus.shutdown()
+            self.car_bus.shutdown()
+        return self.link.replies

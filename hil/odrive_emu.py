@@ -1,0 +1,146 @@
+"""An ODrive (firmware 0.6.x) axis as the agent sees it on CAN: the CANSimple state machine.
+
+What is modelled, because the agent's safety depends on it:
+- axis states IDLE / CLOSED_LOOP_CONTROL, controller mode (torque control
+  only produces torque in TORQUE_CONTROL), errors latched until Clear_Errors;
+- the axis watchdog: *every* frame addressed to the axis feeds it (as the
+  real firmware does), and when it expires in closed loop the axis disarms
+  with WATCHDOG_TIMER_EXPIRED;
+- ODrive's Estop frame: disarm with ESTOP_REQUESTED;
+- cyclic messages: heartbeat at its rate, encoder estimates and torques at
+  the feedback rate, bus voltage/current slowly.
+An axis that is not in closed loop produces no torque at once (the inverter
+stops switching); the paper's motor lag applies only in closed loop, which
+hil.plant.Plant implements through `enabled`.
+
+Encoder model: the wheel turns at its contact point's longitudinal speed over
+R_w (no longitudinal slip, consistent with the paper's tyre model), seen
+through the gear ratio and the wheel's direction sign.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional
+
+from protocol import can_frames
+from protocol import odrive as od
+from protocol.wire import FrameError
+
+
+@dataclass(frozen=True)
+class ODriveEmuConfig:
+    node_id: int
+    heartbeat_hz: float = 50.0
+    feedback_hz: float = 200.0  # encoder estimates + torques
+    bus_hz: float = 10.0  # bus voltage/current
+    watchdog_s: float = 0.2  # 0 disables; ODrive's axis.config.watchdog_timeout
+    gear_ratio: float = 1.0
+    direction: float = 1.0
+    bus_voltage: float = 16.8
+
+
+class ODriveEmulator:
+    def __init__(self, cfg: ODriveEmuConfig, t0: float = 0.0):
+        self.cfg = cfg
+        self.axis_state = od.AxisState.IDLE
+        self.control_mode = od.ControlMode.VOLTAGE_CONTROL
+        self.input_mode = od.InputMode.PASSTHROUGH
+        self.axis_error = 0
+        self.disarm_reason = 0
+        self.input_torque = 0.0  # motor side, N m
+        self.last_rx_t = t0
+        self.heartbeat_on = True  # fault injection: motor-heartbeat-loss
+        self.rx_frames = 0
+        self.rx_rejected = 0
+        self._next = {"hb": t0, "fb": t0, "bus": t0}
+        self._due = t0
+        self.pos_rev = 0.0
+        self._pos_t = t0
+        self._tau_cmd = 0.0  # cached wheel torque command (recomputed on every state change)
+
+    # ---------------------------------------------------------------- state
+    @property
+    def enabled(self) -> bool:
+        return self.axis_state == od.AxisState.CLOSED_LOOP_CONTROL and self.axis_error == 0
+
+    def wheel_torque_cmd(self) -> float:
+        """The torque this axis asks its motor for, in wheel terms."""
+        return self._tau_cmd
+
+    def _update_cmd(self) -> None:
+        if not self.enabled or self.control_mode != od.ControlMode.TORQUE_CONTROL:
+            self._tau_cmd = 0.0
+        else:
+            self._tau_cmd = float(od.motor_to_wheel_torque(self.input_torque, self.cfg.gear_ratio, self.cfg.direction))
+
+    def _disarm(self, error: int) -> None:
+        self.axis_error |= error
+        self.disarm_reason = error
+        self.axis_state = od.AxisState.IDLE
+        self.input_torque = 0.0
+        self._tau_cmd = 0.0
+
+    def inject_error(self, error: int = od.ODriveError.DRV_FAULT) -> None:
+        self._disarm(int(error))
+
+    # -------------------------------------------------------------- receive
+    def receive(self, arbitration_id: int, data: bytes, t: float) -> None:
+        """Handle one frame from the bus; frames for other nodes are ignored."""
+        node, _ = od.split_id(arbitration_id) if arbitration_id <= 0x7FF else (-1, -1)
+        if node != self.cfg.node_id:
+            return
+        self.last_rx_t = t  # the watchdog is fed by any frame addressed to the axis
+        self.rx_frames += 1
+        try:
+            m = od.decode_odrive(arbitration_id, data, (self.cfg.node_id,))
+        except FrameError:
+            self.rx_rejected += 1
+            return
+        if isinstance(m, od.SetAxisState):
+            if m.requested_state == od.AxisState.CLOSED_LOOP_CONTROL:
+                if self.axis_error == 0:
+                    self.axis_state = od.AxisState.CLOSED_LOOP_CONTROL
+            elif m.requested_state == od.AxisState.IDLE:
+                self.axis_state = od.AxisState.IDLE
+                self.input_torque = 0.0
+        elif isinstance(m, od.SetControllerMode):
+            self.control_mode = od.ControlMode(m.control_mode)
+            self.input_mode = od.InputMode(m.input_mode)
+        elif isinstance(m, od.SetInputTorque):
+            self.input_torque = m.torque_nm
+        elif isinstance(m, od.Estop):
+            self._disarm(od.ODriveError.ESTOP_REQUESTED)
+        elif isinstance(m, od.ClearErrors):
+            self.axis_error = 0
+            self.disarm_reason = 0
+        self._update_cmd()
+
+    # ---------------------------------------------------------------- cyclic
+    def tick(self, t: float, wheel_tau: float, wheel_omega: float) -> list[tuple[int, bytes]]:
+        """Advance to time t (watchdog) and return the cyclic frames due now."""
+        c = self.cfg
+        if c.watchdog_s > 0 and self.axis_state == od.AxisState.CLOSED_LOOP_CONTROL \
+                and t - self.last_rx_t > c.watchdog_s:
+            self._disarm(od.ODriveError.WATCHDOG_TIMER_EXPIRED)
+        if t + 1e-9 < self._due:
+            return []
+        out: list[tuple[int, bytes]] = []
+        n = c.node_id
+        vel = float(od.wheel_to_motor_velocity(wheel_omega, c.gear_ratio, c.direction))
+        self.pos_rev += vel * (t - self._pos_t)  # encoder position: integrated at the feedback rate
+        self._pos_t = t
+        if t + 1e-9 >= self._next["fb"]:
+            self._next["fb"] += 1.0 / c.feedback_hz
+            out.append(can_frames.encode(od.GetEncoderEstimates(n, self.pos_rev, vel)))
+            tgt = self.input_torque if self.enabled else 0.0
+            est = float(od.wheel_to_motor_torque(wheel_tau, c.gear_ratio, c.direction))
+            out.append(can_frames.encode(od.GetTorques(n, tgt, est)))
+        if t + 1e-9 >= self._next["hb"]:
+            self._next["hb"] += 1.0 / c.heartbeat_hz
+            if self.heartbeat_on:
+                out.append(can_frames.encode(od.Heartbeat(n, self.axis_error, int(self.axis_state), 0, 1)))
+        if t + 1e-9 >= self._next["bus"]:
+            self._next["bus"] += 1.0 / c.bus_hz
+            out.append(can_frames.encode(od.GetBusVoltageCurrent(n, c.bus_voltage, abs(self.input_torque) * 2.0)))
+        self._due = min(self._next.values())
+        return out

@@ -1,0 +1,99 @@
+"""The virtual car on a CAN bus: truth plant + four ODrive emulators + the IMU node.
+
+`step(t)` advances one plant step: frames that arrived are handed to the
+emulators (which decide each axis' torque command and whether it is live),
+the plant integrates, then the emulators put their cyclic frames on the bus.
+The car only ever talks CAN, so the agent cannot tell it from the real one.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Callable, Optional
+
+import can
+import numpy as np
+
+from protocol import odrive as od
+from vehicle_agent.params import SIM, VehicleParams
+
+from .imu_emu import ImuEmuConfig, ImuEmulator
+from .odrive_emu import ODriveEmuConfig, ODriveEmulator
+from .plant import Plant
+
+
+@dataclass(frozen=True)
+class CarConfig:
+    params: VehicleParams = SIM  # truth plant's parameters (may differ from the agent's)
+    node_ids: tuple[int, int, int, int] = (0, 1, 2, 3)
+    plant_hz: int = 1000
+    heartbeat_hz: float = 50.0
+    feedback_hz: float = 200.0
+    watchdog_s: float = 0.2
+    imu: ImuEmuConfig = field(default_factory=ImuEmuConfig)
+    odom_sigma: float = 0.01  # m/s per wheel at the contact point -> 0.005 m/s on the 4-wheel mean
+    seed: int = 0
+
+
+class VirtualCar:
+    def __init__(self, cfg: CarConfig, bus: can.BusABC, t0: float = 0.0,
+                 tap: Optional[Callable[[float, int, bytes, str], None]] = None):
+        self.cfg = cfg
+        self.bus = bus
+        self.plant = Plant(cfg.params)
+        self.rng = np.random.default_rng(cfg.seed)
+        p = cfg.params
+        self.axes = [ODriveEmulator(ODriveEmuConfig(n, cfg.heartbeat_hz, cfg.feedback_hz, watchdog_s=cfg.watchdog_s,
+                                                    gear_ratio=p.gear_ratio, direction=p.wheel_dir[i]), t0)
+                     for i, n in enumerate(cfg.node_ids)]
+        self.imu = ImuEmulator(cfg.imu, np.random.default_rng(cfg.seed + 7919), t0)
+        self.dt = 1.0 / cfg.plant_hz
+        self.t = t0
+        self.tau_cmd = [0.0] * 4
+        self.tap = tap
+        self.rx = 0
+        self.tx = 0
+        self.tx_dropped = 0
+        self.frozen = False  # fault injection hook (unused by default)
+
+    def _drain(self, t: float) -> None:
+        for _ in range(10000):
+            m = self.bus.recv(timeout=0.0)
+            if m is None:
+                return
+            if m.is_error_frame or m.is_remote_frame or m.is_extended_id:
+                continue
+            self.rx += 1
+            data = bytes(m.data)
+            for ax in self.axes:
+                ax.receive(m.arbitration_id, data, t)
+
+    def _send(self, frames, t: float) -> None:
+        for aid, data in frames:
+            try:
+                self.bus.send(can.Message(arbitration_id=aid, data=data, is_extended_id=False), timeout=0.0)
+                self.tx += 1
+            except can.CanError:
+                self.tx_dropped += 1
+
+    def step(self) -> None:
+        """Advance the car by one plant step (t -> t + dt)."""
+        t = self.t
+        self._drain(t)
+        pl = self.plant
+        for i, ax in enumerate(self.axes):
+            pl.enabled[i] = ax.enabled
+            self.tau_cmd[i] = ax.wheel_torque_cmd()
+        pl.step(self.tau_cmd, self.dt)
+        self.t = t = t + self.dt
+        omega = pl.wheel_speeds()
+        frames = []
+        for i, ax in enumerate(self.axes):
+            if t + 1e-9 >= ax._due:  # odometry noise drawn only when a frame goes out
+                omega[i] += self.cfg.odom_sigma / pl.params.Rw * self.rng.standard_normal()
+            frames += ax.tick(t, pl.x[6 + i], omega[i])
+        if self.imu.due(t):
+            ax_, ay_ = pl.accel()
+            frames += self.imu.tick(t, pl.x[5], ax_, ay_)
+        if frames:
+            self._send(frames, t)

@@ -1,0 +1,206 @@
+"""The agent's CAN side: opens the bus, sorts received frames, counts what it rejects.
+
+Nothing but python-can touches the bus. `open_bus("can0")` / `open_bus("vcan0")`
+gives a socketcan bus (with kernel receive filters from the driver's needs and
+error frames enabled); `open_bus("virtual:<name>")` python-can's in-process
+virtual bus. Any other python-can interface can be named as
+`<interface>:<channel>`.
+
+Receiving is non-blocking and bounded per call, so a flood of garbage can
+delay the loop by at most `max_rx_per_poll` decodes and never stalls it.
+"""
+from __future__ import annotations
+
+import errno
+import math
+import os
+from collections import Counter
+from dataclasses import dataclass, field
+from typing import Callable, Optional, Sequence
+
+import can
+
+from protocol import can_frames, imu_node
+from protocol import estop as estop_frames
+from protocol.wire import FrameError
+
+from .motor_driver import Frame, MotorDriver
+
+Tap = Callable[[float, int, bytes, str, bool], None]  # (t, id, data, "rx"|"tx", is_error)
+
+
+class BusOpenError(RuntimeError):
+    """The CAN channel cannot be opened; the message says how to bring it up."""
+
+
+def _socketcan_hint(channel: str) -> str:
+    if channel.startswith("vcan"):
+        return (f"create it with: sudo modprobe vcan && sudo ip link add dev {channel} type vcan && "
+                f"sudo ip link set {channel} txqueuelen 1000 && sudo ip link set up {channel}")
+    return (f"bring it up with: sudo ip link set {channel} type can bitrate 1000000 restart-ms 100 && "
+            f"sudo ip link set {channel} txqueuelen 1000 && sudo ip link set {channel} up "
+            f"(or enable deploy/systemd/can0.service)")
+
+
+def open_bus(spec: str, can_filters: Optional[list[dict]] = None) -> can.BusABC:
+    """Open a python-can bus from a channel spec (see module docstring)."""
+    if not spec:
+        raise BusOpenError("empty CAN channel spec")
+    if ":" in spec:
+        iface, channel = spec.split(":", 1)
+        if iface == "udp_multicast":
+            raise BusOpenError("the udp_multicast interface is not allowed (it sends off the loopback)")
+        try:
+            return can.Bus(interface=iface, channel=channel, receive_own_messages=False,
+                           **({"can_filters": can_filters} if can_filters and iface != "virtual" else {}))
+        except (can.CanError, OSError, ValueError, ImportError) as e:
+            raise BusOpenError(f"cannot open {spec}: {e}") from None
+    channel = spec
+    if not os.path.exists(f"/sys/class/net/{channel}"):
+        raise BusOpenError(f"no CAN interface {channel!r} on this machine; {_socketcan_hint(channel)}")
+    try:
+        filters = list(can_filters or [])
+        bus = can.Bus(interface="socketcan", channel=channel, can_filters=filters or None,
+                      receive_own_messages=False)
+    except (can.CanError, OSError) as e:
+        if isinstance(e, OSError) and e.errno == errno.EAFNOSUPPORT:
+            raise BusOpenError(f"this kernel has no SocketCAN support (AF_CAN unavailable) for {channel}") from None
+        raise BusOpenError(f"cannot open {channel}: {e}; {_socketcan_hint(channel)}") from None
+    return bus
+
+
+@dataclass
+class ImuState:
+    sample: Optional[imu_node.ImuSample] = None
+    t: Optional[float] = None  # receive time of the last valid sample
+    counter_jump: bool = False  # since the last take_flags()
+    checksum_errors: int = 0  # since the last take_flags()
+    good: int = 0
+    missed: int = 0
+
+
+@dataclass
+class CanStats:
+    rx_frames: int = 0
+    tx_frames: int = 0
+    tx_errors: int = 0
+    error_frames: int = 0
+    rx_errors: Counter = field(default_factory=Counter)
+    rx_bits: int = 0
+    tx_bits: int = 0
+
+
+class CanIO:
+    """Sorts frames between the motor driver, the IMU assembler and e-stop detection."""
+
+    def __init__(self, bus: can.BusABC, driver: MotorDriver, tap: Optional[Tap] = None,
+                 max_rx_per_poll: int = 2000):
+        self.bus = bus
+        self.driver = driver
+        self.tap = tap
+        self.max_rx = max_rx_per_poll
+        self.imu = ImuState()
+        self._asm = imu_node.ImuAssembler()
+        self.stats = CanStats()
+        self.estop_seen = False  # latched until take_flags()
+        self.estop_source = ""
+        self.last_tx_error: Optional[str] = None
+
+    # ---------------------------------------------------------------- receive
+    def poll(self, t: float) -> int:
+        """Drain what has arrived (bounded); returns the number of frames read."""
+        n = 0
+        while n < self.max_rx:
+            try:
+                msg = self.bus.recv(timeout=0.0)
+            except (can.CanError, OSError) as e:
+                self.stats.rx_errors["bus"] += 1
+                self.last_tx_error = str(e)
+                break
+            if msg is None:
+                break
+            n += 1
+            self._handle(msg, t)
+        return n
+
+    def _reject(self, kind: str) -> None:
+        self.stats.rx_errors[kind] += 1
+
+    def _handle(self, msg: can.Message, t: float) -> None:
+        st = self.stats
+        data = bytes(msg.data)
+        if self.tap:
+            self.tap(t, msg.arbitration_id, data, "rx", bool(msg.is_error_frame))
+        if msg.is_error_frame:
+            st.error_frames += 1
+            return
+        st.rx_frames += 1
+        st.rx_bits += 47 + 8 * len(data)
+        if msg.is_remote_frame:
+            return self._reject("rtr")
+        if msg.is_extended_id:
+            return self._reject("unknown_id")
+        aid = msg.arbitration_id
+        try:
+            if self.driver.owns(aid):
+                if self.driver.handle(aid, data, t) == "estop":
+                    self.estop_seen, self.estop_source = True, "can-odrive"
+                return
+            m = can_frames.decode(aid, data)
+        except FrameError as e:
+            if aid in imu_node.IMU_IDS and e.kind == "checksum":
+                self.imu.checksum_errors += 1
+            return self._reject(e.kind)
+        if isinstance(m, estop_frames.DriftEstop):
+            self.estop_seen, self.estop_source = True, f"can-{m.source}"
+            return
+        if isinstance(m, (imu_node.ImuGyro, imu_node.ImuAccel, imu_node.ImuStatus)):
+            try:
+                s = self._asm.push(m)
+            except FrameError as e:
+                if e.kind == "checksum":
+                    self.imu.checksum_errors += 1
+                else:
+                    self.imu.counter_jump = True
+                return self._reject(f"imu_{e.kind}")
+            if s is not None:
+                if s.missed:
+                    self.imu.counter_jump = True
+                    self.imu.missed += s.missed
+                self.imu.sample, self.imu.t = s, t
+                self.imu.good += 1
+            return
+        self._reject("unexpected")  # a valid frame nobody here consumes (e.g. commands to ODrives)
+
+    def take_flags(self) -> tuple[bool, int, bool, str]:
+        """(imu_counter_jump, imu_checksum_errors, estop_seen, estop_source) since the last call."""
+        out = (self.imu.counter_jump, self.imu.checksum_errors, self.estop_seen, self.estop_source)
+        self.imu.counter_jump = False
+        self.imu.checksum_errors = 0
+        self.estop_seen = False
+        self.estop_source = ""
+        return out
+
+    # ------------------------------------------------------------------- send
+    def send(self, frames: Sequence[Frame], t: float) -> bool:
+        """Send frames in order; False (and counted) if the bus refused any."""
+        ok = True
+        for aid, data in frames:
+            try:
+                self.bus.send(can.Message(arbitration_id=aid, data=data, is_extended_id=False), timeout=0.0)
+            except (can.CanError, OSError) as e:
+                self.stats.tx_errors += 1
+                self.last_tx_error = str(e)
+                ok = False
+                continue
+            self.stats.tx_frames += 1
+            self.stats.tx_bits += 47 + 8 * len(data)
+            if self.tap:
+                self.tap(t, aid, data, "tx", False)
+        return ok
+
+    def close(self) -> None:
+        try:
+            self.bus.shutdown()
+        except Exception:  # pragma: no cover - best effort at exit
+            pass

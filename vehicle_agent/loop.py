@@ -1,0 +1,344 @@
+"""The onboard control loop: read bus -> measurements -> estimator -> controller -> safety -> bus.
+
+One `Agent.step()` is one control period at `clock.now()`. The loop is the
+only code that sends to an axis (DESIGN.md: any frame feeds an ODrive's
+watchdog, so a poller elsewhere could keep a dead loop's axes armed): while
+the supervisor says the axes are idle nothing periodic is sent at all, and
+the motor controllers' own watchdog idles them if this process stalls.
+
+The same class runs on the car (MonotonicClock, socketcan, Zenoh link) and in
+lockstep HIL (SimClock, a python-can bus shared with the emulators, LocalLink).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+from typing import Any, Optional, Protocol
+
+from protocol import messages as msg
+
+from . import controller as ctl
+from . import manoeuvres
+from . import safety
+from .can_io import CanIO
+from .params import SIM, VehicleParams
+
+MANOEUVRE_VERBS = ("circle", "figure-eight")
+# Zenoh verbs -> supervisor verbs
+_SAFETY_VERB = {"arm": "arm", "disarm": "disarm", "stop": "stop", "estop": "estop", "reset": "reset",
+                "circle": "start", "figure-eight": "start"}
+
+
+class Clock(Protocol):
+    def now(self) -> float: ...
+    def sleep_until(self, t: float) -> None: ...
+
+
+@dataclass(frozen=True)
+class AgentConfig:
+    vehicle_id: str = "car0"
+    control_hz: int = 200
+    params: VehicleParams = SIM
+    estimator: str = "ukf"  # "ukf" | "none": what feeds beta_est and the supervisor's envelope
+    safety_beta: str = "ukf"  # "ukf" | "integrator": which beta estimate the supervisor checks
+    beta_feedback: bool = False  # the paper's controller is open-beta
+    gyro_calib_s: float = 0.5  # average the gyro this long at standstill before arming
+    feedback_fresh_s: float = 0.02
+    can_stats_every: int = 20  # publish CAN statistics every N periods
+    controller_file: Optional[str] = None
+    safety_file: Optional[str] = None
+
+
+@dataclass
+class Measurements:
+    u: float = math.nan
+    r: float = math.nan
+    ax: float = math.nan
+    ay: float = math.nan
+    gyro_z: float = math.nan
+    omega: tuple = (math.nan,) * 4
+    tau_meas: tuple = (math.nan,) * 4
+
+
+class Agent:
+    def __init__(self, cfg: AgentConfig, can_io: CanIO, link: Any, clock: Clock,
+                 limits: Optional[safety.SafetyLimits] = None):
+        self.cfg = cfg
+        self.io = can_io
+        self.link = link
+        self.clock = clock
+        self.dt = 1.0 / cfg.control_hz
+        p = cfg.params
+        pfile = manoeuvres.load_params_file(cfg.controller_file)
+        self.cp = replace(manoeuvres.controller_params(pfile, p), beta_feedback=cfg.beta_feedback)
+        self.plans = {name: manoeuvres.plan(name, pfile, p) for name in MANOEUVRE_VERBS}
+        self.limits = limits or safety.load_limits(cfg.safety_file, p)
+        self.sup = safety.initial()
+        self.plan: Optional[ctl.Plan] = None
+        self.cs = ctl.ControllerState()
+        self.link_t: Optional[float] = None
+        self.axes_live = False
+        self.meas = Measurements()
+        self.gyro_bias = 0.0
+        self._calib: list[float] = []
+        self.seq: dict[str, int] = {}
+        self.k = 0
+        self.pose = [0.0, 0.0, 0.0]
+        self.est = None
+        self.est_out = None
+        self.beta_int = math.nan
+        self._integrator = None
+        if cfg.estimator == "ukf":
+            from .estimation.integrator import BetaIntegrator
+            from .estimation.ukf import SideslipUKF
+
+            self.est = SideslipUKF(p, dt=self.dt)
+            self._integrator = BetaIntegrator()
+        self.last_out: Optional[safety.SafetyOutput] = None
+        self.stopped = False
+
+    # ------------------------------------------------------------ helpers
+    def _next_seq(self, stream: str) -> int:
+        s = self.seq.get(stream, 0)
+        self.seq[stream] = s + 1
+        return s
+
+    def _t_ns(self, t: float) -> int:
+        return int(round(t * 1e9))
+
+    def _measure(self, t: float) -> Measurements:
+        st = self.io.driver.status
+        fresh = [s.fb_t is not None and t - s.fb_t <= self.cfg.feedback_fresh_s and math.isfinite(s.omega)
+                 for s in st]
+        omega = tuple(s.omega if f else math.nan for s, f in zip(st, fresh))
+        p = self.cfg.params
+        # u = R_w * mean wheel speed: the y_i r terms cancel over a symmetric car
+        good = [w for w in omega if math.isfinite(w)]
+        u = p.Rw * sum(good) / len(good) if len(good) == 4 else self.meas.u
+        imu = self.io.imu
+        if imu.sample is not None and imu.t is not None and t - imu.t <= self.limits.imu_timeout:
+            gz = imu.sample.gyro[2]
+            ax, ay = imu.sample.accel[0], imu.sample.accel[1]
+        else:
+            gz = ax = ay = math.nan
+        tau = tuple(s.tau_meas if s.tau_t is not None and t - s.tau_t <= self.cfg.feedback_fresh_s else math.nan
+                    for s in st)
+        return Measurements(u=u, r=gz - self.gyro_bias if math.isfinite(gz) else self.meas.r,
+                            ax=ax, ay=ay, gyro_z=gz, omega=omega, tau_meas=tau)
+
+    def _calibrate(self, m: Measurements) -> None:
+        """Average the gyro while disarmed and still: the controller wants a bias-corrected r."""
+        if self.sup.state != safety.State.DISARMED or not math.isfinite(m.gyro_z):
+            return
+        if math.isfinite(m.u) and abs(m.u) > 0.02:
+            self._calib.clear()
+            return
+        self._calib.append(m.gyro_z)
+        n = int(self.cfg.gyro_calib_s * self.cfg.control_hz)
+        if len(self._calib) > n:
+            self._calib = self._calib[-n:]
+        self.gyro_bias = sum(self._calib) / len(self._calib)
+
+    def _estimate(self, m: Measurements) -> None:
+        if self.est is None:
+            return
+        from .estimation.ukf import UkfMeasurement
+
+        tau = [x if math.isfinite(x) else 0.0 for x in m.tau_meas]
+        self.est.predict(tau, self.dt)
+        self.est.update(UkfMeasurement(gyro_r=m.gyro_z, ax=m.ax, ay=m.ay, wheel_speed=list(m.omega)))
+        self.est_out = self.est.estimate()
+        if math.isfinite(m.ax) and math.isfinite(m.ay) and math.isfinite(m.r) and math.isfinite(m.u):
+            self.beta_int = self._integrator.step(m.ax, m.ay, m.r, m.u, self.dt)
+        e = self.est_out
+        c, s = math.cos(self.pose[2]), math.sin(self.pose[2])
+        self.pose[0] += (e.u * c - e.v * s) * self.dt
+        self.pose[1] += (e.u * s + e.v * c) * self.dt
+        self.pose[2] += e.r * self.dt
+
+    # --------------------------------------------------------------- step
+    def step(self) -> safety.SafetyOutput:
+        t = self.clock.now()
+        io = self.io
+        io.poll(t)
+        jump, cks, estop_can, estop_src = io.take_flags()
+        verbs: list[str] = []
+        pending = []
+        estop_now = estop_can
+        for pc in self.link.poll_commands():
+            v = pc.cmd.verb
+            if v == "heartbeat":
+                self.link_t = t
+                continue
+            if v == "set-params":
+                ok, why = self._set_params(pc.cmd.args)
+                pc.reply(ok, why)
+                continue
+            sv = _SAFETY_VERB.get(v)
+            if sv is None:
+                pc.reply(False, f"unknown verb {v!r}")
+                continue
+            ok, why = safety.accepted(sv, self.sup.state)
+            if not ok:
+                pc.reply(False, why)
+                continue
+            if sv == "start" and self.plan is not None and self.sup.state == safety.State.ARMED:
+                pass
+            pending.append((pc, v, sv))
+            verbs.append(sv)
+            if v == "estop":
+                estop_now = True
+                estop_src = "zenoh"
+            if sv == "start":
+                self.plan, self.cs = self.plans[v], ctl.ControllerState()
+        m = self._measure(t)
+        self.meas = m
+        self._calibrate(m)
+        self._estimate(m)
+
+        # controller
+        running = self.sup.state in (safety.State.RUNNING,) or "start" in verbs
+        if self.plan is not None and running:
+            if "stop" in verbs:  # jump to the plan's stop segment
+                self.cs = replace(self.cs, seg=len(self.plan.segments) - 1, t_seg=0.0)
+            beta_m = self.est_out.beta if (self.cp.beta_feedback and self.est_out) else math.nan
+            u_c = m.u if math.isfinite(m.u) else 0.0
+            r_c = m.r if math.isfinite(m.r) else 0.0
+            self.cs, tau_req = ctl.step(self.cp, self.plan, self.cs, ctl.Measurement(u_c, r_c, beta_m), self.dt)
+            if self.cs.done and "stop" not in verbs and self.sup.state == safety.State.RUNNING:
+                verbs.append("stop")  # the manoeuvre is over: ramp out and stay armed
+        else:
+            tau_req = (0.0, 0.0, 0.0, 0.0)
+
+        st = io.driver.status
+        e = self.est_out
+        beta_s = e.beta if e is not None else 0.0
+        if self.cfg.safety_beta == "integrator" and math.isfinite(self.beta_int):
+            beta_s = self.beta_int
+        inp = safety.SafetyInputs(
+            t=t, tau_request=tau_req, link_alive_t=self.link_t, imu_last_valid_t=io.imu.t,
+            imu_counter_jump=jump, imu_checksum_errors=cks,
+            motor_error=tuple(s.axis_error for s in st), motor_hb_t=tuple(s.hb_t for s in st),
+            axis_closed_loop=tuple(s.closed_loop for s in st),
+            r=m.r, beta_est=beta_s,
+            speed=(math.hypot(e.u, e.v) if e is not None else (abs(m.u) if math.isfinite(m.u) else 0.0)),
+            estop=estop_now, estop_source=estop_src, commands=tuple(verbs),
+        )
+        self.sup, out = safety.step(self.sup, inp, self.limits)
+        self._apply(out, t, estop_now)
+        self._answer(pending, out)
+        if self.sup.state not in (safety.State.RUNNING, safety.State.STOPPING):
+            self.plan = None
+        self._publish(t, out, m, tau_req)
+        self.last_out = out
+        self.k += 1
+        return out
+
+    def _apply(self, out: safety.SafetyOutput, t: float, estop_now: bool) -> None:
+        io, drv = self.io, self.io.driver
+        if estop_now:
+            io.send(drv.estop_frames(), t)
+        if out.clear_errors:
+            io.send(drv.clear_errors_frames(), t)
+        if out.axes_closed_loop:
+            if not self.axes_live:
+                io.send(drv.arm_frames(), t)
+                self.axes_live = True
+            io.send(drv.torque_frames(out.tau), t)
+        elif self.axes_live:
+            io.send(drv.disarm_frames(), t)
+            self.axes_live = False
+
+    def _answer(self, pending, out: safety.SafetyOutput) -> None:
+        for pc, v, sv in pending:
+            ev = next((e for e in out.events if e.verb == sv), None)
+            if ev is None:
+                pc.reply(True, f"{v}: accepted")
+            else:
+                pc.reply(ev.kind != safety.Kind.REFUSED, ev.reason)
+
+    def _set_params(self, args: dict) -> tuple[bool, str]:
+        allowed = {"beta_feedback": bool, "safety_beta": str}
+        if self.sup.state in (safety.State.RUNNING, safety.State.STOPPING):
+            return False, "set-params refused while running"
+        bad = [k for k in args if k not in allowed or not isinstance(args[k], allowed[k])]
+        if bad:
+            return False, f"set-params: unknown or mistyped keys {bad}; settable: {sorted(allowed)}"
+        if "safety_beta" in args and args["safety_beta"] not in ("ukf", "integrator"):
+            return False, "set-params: safety_beta must be 'ukf' or 'integrator'"
+        self.cfg = replace(self.cfg, **args)
+        if "beta_feedback" in args:
+            self.cp = replace(self.cp, beta_feedback=args["beta_feedback"])
+        return True, f"set-params: {args}"
+
+    # ---------------------------------------------------------- telemetry
+    def _publish(self, t: float, out: safety.SafetyOutput, m: Measurements, tau_req) -> None:
+        L = self.link
+        t_ns = self._t_ns(t)
+        plan, cs = self.plan, self.cs
+        ph = ctl.phase(plan, cs) if plan is not None else "idle"
+        ref = ctl.reference(plan, cs) if plan is not None else (0.0, 0.0, 0.0)
+        e = self.est_out
+        fin = lambda x: x if (x is not None and math.isfinite(x)) else None
+        L.publish(msg.State(
+            t_ns=t_ns, seq=self._next_seq("state"), phase=ph, ref=msg.Ref(u=ref[0], beta=ref[1], r=ref[2]),
+            u=fin(m.u), r=fin(m.r),
+            beta_est=fin(e.beta) if e else None, beta_std=fin(e.beta_std) if e else None,
+            beta_int=fin(self.beta_int), u_est=fin(e.u) if e else None, v_est=fin(e.v) if e else None,
+            r_est=fin(e.r) if e else None,
+            X=self.pose[0] if e else None, Y=self.pose[1] if e else None, psi=self.pose[2] if e else None,
+            safety_state=out.state.value))
+        L.publish(msg.TorqueCmd(t_ns=t_ns, seq=self._next_seq("torque_cmd"), tau=list(out.tau)))
+        st = self.io.driver.status
+        L.publish(msg.Feedback(t_ns=t_ns, seq=self._next_seq("feedback"),
+                               tau_meas=[s.tau_meas if math.isfinite(s.tau_meas) else 0.0 for s in st],
+                               wheel_speed=[s.omega if math.isfinite(s.omega) else 0.0 for s in st],
+                               axis_state=[int(s.axis_state) for s in st],
+                               axis_error=[int(s.axis_error) for s in st]))
+        prev = self.last_out.state if self.last_out else None
+        if out.events or out.state != prev or self.k % self.cfg.can_stats_every == 0:
+            ev = out.events[-1] if out.events else None
+            L.publish(msg.Safety(t_ns=t_ns, seq=self._next_seq("safety"), state=out.state.value,
+                                 reason=self.sup.fault_reason or (ev.reason if ev else out.state.value),
+                                 event=ev.kind if ev else None))
+        for ev in out.events:
+            level = "error" if ev.to_state == safety.State.FAULTED else (
+                "warn" if ev.kind in (safety.Kind.REFUSED, safety.Kind.LINK) else "info")
+            L.publish(msg.Event(t_ns=t_ns, seq=self._next_seq("event"), level=level, source="safety",
+                                text=f"{ev.from_state.value} -> {ev.to_state.value}: {ev.reason} [{ev.kind}]"))
+        if self.k % self.cfg.can_stats_every == 0:
+            s = self.io.stats
+            el = max(t, self.dt)
+            ages = [None if x.hb_t is None else max(0.0, (t - x.hb_t) * 1e3) for x in st]
+            L.publish(msg.CanStats(t_ns=t_ns, seq=self._next_seq("can_stats"), rx_frames=s.rx_frames,
+                                   tx_frames=s.tx_frames, rx_errors=dict(s.rx_errors), error_frames=s.error_frames,
+                                   bus_load=(s.rx_bits + s.tx_bits) / el / 1e6, age_ms=ages))
+
+    # ----------------------------------------------------------- lifecycle
+    def shutdown(self) -> None:
+        """Idle the axes before exit (SIGINT/SIGTERM)."""
+        if self.stopped:
+            return
+        t = self.clock.now()
+        self.sup, out = safety.step(self.sup, safety.SafetyInputs(t=max(t, self.sup.t or t), shutdown=True),
+                                    self.limits)
+        self.io.send(self.io.driver.disarm_frames(), t)
+        self.axes_live = False
+        self._publish(t, out, self.meas, (0.0,) * 4)
+        self.stopped = True
+
+    def run_realtime(self, should_stop, max_periods: Optional[int] = None) -> None:
+        """Run periods on the clock until should_stop() (bounded by max_periods)."""
+        t_next = self.clock.now()
+        n = 0
+        try:
+            while not should_stop() and (max_periods is None or n < max_periods):
+                self.step()
+                n += 1
+                t_next += self.dt
+                now = self.clock.now()
+                if now > t_next + 5 * self.dt:  # overran badly: resynchronise rather than burst
+                    t_next = now
+                self.clock.sleep_until(t_next)
+        finally:
+            self.shutdown()
