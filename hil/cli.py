@@ -71,6 +71,28 @@ def cmd_run(a) -> int:
     return 0
 
 
+def cmd_plant(a) -> int:
+    import signal
+    import threading
+
+    from vehicle_agent.can_io import BusOpenError
+
+    from .plant_rt import run_plant
+
+    stop = threading.Event()
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    print(f"hil plant: virtual car {a.vehicle} on {a.can} (time scale {a.time_scale})", file=sys.stderr, flush=True)
+    try:
+        rt = run_plant(a.can, a.vehicle, a.seed, a.imu, a.time_scale, a.duration, a.out, tuple(a.zenoh_connect),
+                       tuple(a.zenoh_listen), _plant_params(a), stop)
+    except BusOpenError as e:
+        print(f"hil plant: {e}", file=sys.stderr)
+        return 1
+    print(f"hil plant: {rt.steps} plant steps, max lag {rt.max_lag_s * 1e3:.1f} ms", file=sys.stderr)
+    return 0
+
+
 def _parse_fault(spec: str):
     from .faults import parse_fault
 
@@ -118,6 +140,24 @@ def build_parser() -> argparse.ArgumentParser:
                    "motor-heartbeat-loss:<wheel>, can-fuzz, agent-stall, estop-zenoh, estop-can")
     p.add_argument("--quiet", action="store_true", help="no progress and no table")
     p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("plant", help="only the virtual car (plant + ODrive and IMU emulators), in real time",
+                       description="Run the virtual car in real time on a CAN channel, so a vehicle-agent in "
+                       "another process drives it (e.g. both on vcan0).")
+    p.add_argument("--can", required=True, metavar="CHANNEL", help="vcan0 / can0 (socketcan) or virtual:<name>")
+    p.add_argument("--vehicle", default="car0", help="vehicle id for the truth topic (default car0)")
+    p.add_argument("--seed", type=int, default=0, help="sensor noise seed")
+    p.add_argument("--imu", choices=["ideal", "default", "realistic"], default="default", help="IMU model")
+    p.add_argument("--plant-mu", type=float, default=None, help="truth plant friction")
+    p.add_argument("--plant-calpha", type=float, default=None, help="truth plant cornering stiffness [N/rad]")
+    p.add_argument("--time-scale", type=float, default=1.0, help="slow the clock (e.g. 0.1 under emulation)")
+    p.add_argument("--duration", type=float, default=None, help="stop after this many (scaled) seconds")
+    p.add_argument("--out", default=None, help="write truth to this MCAP file")
+    p.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT",
+                   help="publish truth on hil/<vid>/truth via this Zenoh endpoint (repeatable)")
+    p.add_argument("--zenoh-listen", action="append", default=[], metavar="ENDPOINT",
+                   help="listen for Zenoh peers on this endpoint (repeatable)")
+    p.set_defaults(func=cmd_plant)
 
     p = sub.add_parser("report", help="the paper's error table (and a plot) for a logged run",
                        description="Read a HIL MCAP log and print max/RMSE of yaw-rate, sideslip and velocity "

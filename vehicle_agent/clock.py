@@ -11,14 +11,17 @@ import time
 
 
 class MonotonicClock:
+    """The host's monotonic clock, scaled. No per-process offset: two processes
+    on one machine (agent and `hil plant`) share a time base, so their logs
+    join by timestamp."""
+
     def __init__(self, time_scale: float = 1.0):
         if not time_scale > 0:
             raise ValueError("time_scale must be > 0")
         self.scale = time_scale
-        self._t0 = time.monotonic()
 
     def now(self) -> float:
-        return (time.monotonic() - self._t0) * self.scale
+        return time.monotonic() * self.scale
 
     def sleep_until(self, t: float) -> None:
         dt = (t - self.now()) / self.scale

@@ -1,0 +1,118 @@
+"""`hil plant`: only the virtual car (plant + emulators), in real time, on a CAN channel.
+
+On a machine with SocketCAN, `hil plant --can vcan0` in one process and
+`vehicle-agent --can vcan0` in another fly the car exactly as on the road.
+The plant catches up in fixed 1 ms steps to the (optionally slowed) clock,
+so its dynamics stay the deterministic fixed-step integration whatever the
+host's scheduling; frames that arrived meanwhile are handled at the step
+where they are read. Truth goes to a local MCAP (`--out`) and, with a Zenoh
+endpoint, onto `hil/<vid>/truth` so a ground station records it beside the
+agent's telemetry (both processes share the host's monotonic time base).
+"""
+from __future__ import annotations
+
+import json
+import math
+import sys
+import threading
+from typing import Callable, Optional
+
+from protocol import keys, messages as msg
+from vehicle_agent.clock import MonotonicClock
+
+from .runlog import RunLog
+from .virtual_car import CarConfig, VirtualCar
+
+
+class TruthPublisher:
+    """Publishes truth on Zenoh (loopback endpoints, scouting off)."""
+
+    def __init__(self, vehicle_id: str, connect: list[str], listen: list[str]):
+        import zenoh
+
+        zc = zenoh.Config()
+        zc.insert_json5("mode", json.dumps("peer"))
+        zc.insert_json5("connect/endpoints", json.dumps(list(connect)))
+        zc.insert_json5("listen/endpoints", json.dumps(list(listen)))
+        zc.insert_json5("scouting/multicast/enabled", "false")
+        zc.insert_json5("scouting/gossip/enabled", "false")
+        self.session = zenoh.open(zc)
+        self.pub = self.session.declare_publisher(keys.hil_truth_key(vehicle_id))
+
+    def put(self, m: msg.Message) -> None:
+        self.pub.put(m.encode())
+
+    def close(self) -> None:
+        try:
+            self.pub.undeclare()
+        finally:
+            self.session.close()
+
+
+class RealtimeCar:
+    def __init__(self, car: VirtualCar, clock: MonotonicClock, truth_hz: float = 200.0,
+                 on_truth: Optional[Callable[[int, list, list], None]] = None):
+        self.car = car
+        self.clock = clock
+        self.on_truth = on_truth
+        self.truth_every = max(1, int(round(car.cfg.plant_hz / truth_hz)))
+        self.steps = 0
+        self.max_lag_s = 0.0
+        self.car.t = clock.now()
+        self.t0 = self.car.t
+
+    def run(self, should_stop: Callable[[], bool]) -> None:
+        car, clock = self.car, self.clock
+        dt = car.dt
+        while not should_stop():
+            now = clock.now()
+            lag = now - car.t
+            self.max_lag_s = max(self.max_lag_s, lag)
+            if lag > 0.5:  # the host stalled: do not try to integrate half a second in a burst
+                car.t = now - dt
+            while car.t + dt <= now:
+                if self.on_truth and self.steps % self.truth_every == 0:
+                    self.on_truth(int(round(car.t * 1e9)), list(car.plant.x), list(car.tau_cmd))
+                car.step()
+                self.steps += 1
+            clock.sleep_until(car.t + dt)
+
+
+def run_plant(channel: str, vehicle_id: str = "car0", seed: int = 0, imu: str = "default",
+              time_scale: float = 1.0, duration: Optional[float] = None, out: Optional[str] = None,
+              zenoh_connect: tuple = (), zenoh_listen: tuple = (), plant_params=None,
+              stop_event: Optional[threading.Event] = None) -> RealtimeCar:
+    from vehicle_agent.can_io import open_bus
+    from vehicle_agent.params import SIM
+
+    from .imu_emu import ImuEmuConfig
+
+    bus = open_bus(channel)
+    clock = MonotonicClock(time_scale)
+    car = VirtualCar(CarConfig(params=plant_params or SIM, seed=seed, imu=ImuEmuConfig.mode(imu)), bus,
+                     t0=clock.now())
+    log = RunLog(out, vehicle_id, metadata={"runner": "hil plant (real time)", "channel": channel}) if out else None
+    pub = TruthPublisher(vehicle_id, list(zenoh_connect), list(zenoh_listen)) if (zenoh_connect or zenoh_listen) \
+        else None
+    seq = [0]
+
+    def on_truth(t_ns, x, tau_cmd):
+        if log:
+            log.truth(t_ns, x, tau_cmd)
+        if pub:
+            pub.put(msg.HilTruth(t_ns=t_ns, seq=seq[0], X=x[0], Y=x[1], psi=x[2], u=x[3], v=x[4], r=x[5],
+                                 beta=math.atan2(x[4], x[3]), tau=x[6:10], tau_cmd=tau_cmd))
+            seq[0] += 1
+
+    rt = RealtimeCar(car, clock, on_truth=on_truth)
+    t_end = None if duration is None else clock.now() + duration
+    stop = stop_event or threading.Event()
+    try:
+        rt.run(lambda: stop.is_set() or (t_end is not None and clock.now() >= t_end))
+    finally:
+        if log:
+            log.close()
+        if pub:
+            pub.close()
+        bus.shutdown()
+    return rt
