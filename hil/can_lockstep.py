@@ -36,18 +36,26 @@ class _Pending:
 
 
 class LockstepLink:
-    """The agent's link in lockstep: commands are queued by the scenario, telemetry goes to the log."""
+    """The agent's link in lockstep: commands are queued by the scenario, telemetry goes to the log.
 
-    def __init__(self, on_publish: Callable[[msg.Message], None]):
+    Every submitted command is also handed to on_command (the run log writes
+    it on drift/<vid>/cmd/<verb>), so a replay can feed the agent the same
+    commands at the same times."""
+
+    def __init__(self, on_publish: Callable[[msg.Message], None],
+                 on_command: Optional[Callable[[msg.Command], None]] = None):
         self.on_publish = on_publish
+        self.on_command = on_command
         self.inbox: list[msg.Command] = []
         self.replies: list[tuple[str, bool, str]] = []
         self._seq = 0
 
     def submit(self, verb: str, t: float, args: Optional[dict] = None) -> None:
-        self.inbox.append(msg.Command(t_ns=int(round(t * 1e9)), seq=self._seq, verb=verb, args=args or {},
-                                      sender="hil-scenario"))
+        c = msg.Command(t_ns=int(round(t * 1e9)), seq=self._seq, verb=verb, args=args or {}, sender="hil-scenario")
+        self.inbox.append(c)
         self._seq += 1
+        if self.on_command:
+            self.on_command(c)
 
     def poll_commands(self):
         out = [_Pending(c, self.replies) for c in self.inbox]
@@ -80,7 +88,8 @@ class RunConfig:
     bus_channel: Optional[str] = None
     bus_interface: str = "lockstep"  # or "virtual" (python-can's threaded in-process bus)
     log_frames: bool = True
-    faults: list = field(default_factory=list)  # (kind, t) pairs, see hil.faults
+    faults: list = field(default_factory=list)  # hil.faults.Fault list
+    plan_overrides: dict = field(default_factory=dict)  # e.g. {"hold_s": 4.0}: shorter manoeuvres
 
 
 class LockstepRun:
@@ -90,8 +99,13 @@ class LockstepRun:
         chan = rc.bus_channel or f"lockstep-{id(self)}"
         self.agent_bus = can.Bus(interface=rc.bus_interface, channel=chan, receive_own_messages=False)
         self.car_bus = can.Bus(interface=rc.bus_interface, channel=chan, receive_own_messages=False)
+        import json as _json
+
         self.log = RunLog(out, rc.vehicle_id, metadata={
             "scenario": rc.scenario, "seed": rc.seed, "runner": "hil run (lockstep over CAN)", "imu": rc.imu,
+            "imu_latency_s": rc.imu_latency_s, "estimator": rc.estimator, "control_hz": rc.control_hz,
+            "plant_hz": rc.plant_hz, "profile": rc.params.name, "plan_overrides": _json.dumps(rc.plan_overrides),
+            "faults": " ".join(str(f) for f in rc.faults),
             "plant_mu": (rc.plant_params or rc.params).mu, "plant_C_alpha": (rc.plant_params or rc.params).C_alpha,
         }) if out else None
         plant_p = rc.plant_params or rc.params
@@ -100,9 +114,10 @@ class LockstepRun:
         p = rc.params
         driver = ODriveDriver(gear_ratio=p.gear_ratio, wheel_dir=p.wheel_dir, wheel_tau_max=p.tau_max)
         self.io = CanIO(self.agent_bus, driver, tap=self._tap if (self.log and rc.log_frames) else None)
-        self.link = LockstepLink(self._on_publish)
+        self.link = LockstepLink(self._on_publish, self._on_command)
         self.agent = Agent(AgentConfig(vehicle_id=rc.vehicle_id, control_hz=rc.control_hz, params=p,
-                                       estimator=rc.estimator), self.io, self.link, self.clock)
+                                       estimator=rc.estimator, plan_overrides=tuple(rc.plan_overrides.items())),
+                           self.io, self.link, self.clock)
         self.progress = progress
         self.states: list[msg.State] = []
         self.heartbeat = True  # the scenario's ground-station heartbeat (link-loss turns it off)
@@ -113,6 +128,12 @@ class LockstepRun:
 
     def _tap(self, t: float, aid: int, data: bytes, d: str, err: bool) -> None:
         self.log.can_frame(int(round(t * 1e9)), aid, data, d, err)
+
+    def _on_command(self, c: msg.Command) -> None:
+        if self.log:
+            from protocol import keys
+
+            self.log.put(keys.cmd_key(self.rc.vehicle_id, c.verb), c)
 
     def _on_publish(self, m: msg.Message) -> None:
         if self.log:

@@ -47,6 +47,7 @@ class AgentConfig:
     can_stats_every: int = 20  # publish CAN statistics every N periods
     controller_file: Optional[str] = None
     safety_file: Optional[str] = None
+    plan_overrides: tuple = ()  # ((key, value), ...) applied to every manoeuvre's table, e.g. (("hold_s", 4.0),)
 
 
 @dataclass
@@ -71,7 +72,7 @@ class Agent:
         p = cfg.params
         pfile = manoeuvres.load_params_file(cfg.controller_file)
         self.cp = replace(manoeuvres.controller_params(pfile, p), beta_feedback=cfg.beta_feedback)
-        self.plans = {name: manoeuvres.plan(name, pfile, p) for name in MANOEUVRE_VERBS}
+        self.plans = {name: manoeuvres.plan(name, pfile, p, **dict(cfg.plan_overrides)) for name in MANOEUVRE_VERBS}
         self.limits = limits or safety.load_limits(cfg.safety_file, p)
         self.sup = safety.initial()
         self.plan: Optional[ctl.Plan] = None
