@@ -1,0 +1,141 @@
+"""Cost of one SideslipUKF step (update + estimate + predict) at the 5 ms control period.
+
+Variants run interleaved step by step on the same synthetic drift data, so
+machine load hits all of them alike:
+
+  batched euler   the shipped configuration: fx/hx on the whole sigma matrix
+  batched rk2/rk4 the same with the heavier integration schemes
+  per-point       filterpy's stock loop: fx and hx called once per sigma point
+                  (euler, and rk4 as the naive implementation would be)
+  trivial model   filterpy's stock UKF with the same dimensions and a linear
+                  fx/hx, i.e. the floor set by filterpy's own bookkeeping
+
+Wall time (perf_counter) includes preemption by other processes; CPU time
+(thread_time) does not, and its minimum approximates the cost on an idle
+core. The target is p99 < 1 ms wall per step.
+
+    python bench/bench_ukf.py [--steps 2000] [--no-gc]
+"""
+from __future__ import annotations
+
+import argparse
+import gc
+import math
+import os
+import time
+
+import numpy as np
+from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter
+
+from vehicle_agent import equilibrium, model
+from vehicle_agent.estimation import SideslipUKF, UkfMeasurement, UkfTuning
+from vehicle_agent.params import SIM
+
+DT = 0.005
+
+
+def drift_data(n: int, seed: int) -> np.ndarray:
+    """Sensor rows [gyro, ax, ay, w x4, tau x4]: accelerate, pulse, hold the -20 deg drift."""
+    eq = equilibrium.solve(2.0, math.radians(-20), 2.8)
+    diff = np.array([-1.0, 1.0, -1.0, 1.0])
+    rng = np.random.default_rng(seed)
+    yi = np.array([xy[1] for xy in SIM.wheel_xy])
+    x = [0.0] * 10
+    out = np.empty((n, 11))
+    for k in range(n):
+        t = k * DT
+        if t < 2.0:
+            tc = np.clip(np.full(4, 0.6 * (2.0 - x[3])), -0.4, 0.4)
+        elif t < 2.2:
+            tc = np.array([-0.4, 0.6, -0.4, 0.6])
+        else:
+            tc = np.clip(np.asarray(eq.tau) + 0.3 * (2.0 - x[3]) + 0.15 * (2.8 - x[5]) * diff, -0.8, 0.8)
+        _, _, _, ax, ay = model.body_accel(SIM, x[3], x[4], x[5], x[6:10])
+        out[k, :3] = (x[5] + 0.01, ax + 0.15, ay - 0.1)
+        out[k, 3:7] = (x[3] - x[5] * yi) / SIM.Rw
+        out[k, 7:] = x[6:10]
+        x = model.rk4_step(SIM, x, list(tc), DT)
+    out[:, 0] += rng.normal(0, 0.0035, n)
+    out[:, 1:3] += rng.normal(0, 0.15, (n, 2))
+    out[:, 3:7] += rng.normal(0, 0.4, (n, 4))
+    out[:, 7:] += rng.normal(0, 0.005, (n, 4))
+    return out
+
+
+class Trivial:
+    """filterpy's stock UKF, same dimensions (7 states, 7 measurements), linear fx/hx."""
+
+    def __init__(self):
+        pts = MerweScaledSigmaPoints(7, 1.0, 2.0, 0.0)
+        self.kf = UnscentedKalmanFilter(7, 7, DT, hx=lambda x: x.copy(), fx=lambda x, dt: x, points=pts)
+        self.kf.Q *= 1e-3
+        self.kf.R *= 1e-2
+
+    def step(self, s):
+        self.kf.update(np.asarray(s[:7]))
+        self.kf.predict()
+
+
+class Real:
+    def __init__(self, batched: bool, scheme: str):
+        self.f = SideslipUKF(SIM, UkfTuning.default().with_(scheme=scheme), DT, batched=batched)
+
+    def step(self, s):
+        self.f.update(UkfMeasurement(s[0], s[1], s[2], s[3:7], tau=s[7:11]))
+        self.f.estimate()
+        self.f.predict(s[7:11])
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--steps", type=int, default=2000, help="steps per variant (5 ms each)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--no-gc", action="store_true", help="disable the cyclic GC while timing")
+    a = ap.parse_args(argv)
+    if a.steps < 10:
+        ap.error("--steps must be at least 10")
+    data = drift_data(a.steps, a.seed)
+    variants = {
+        "batched euler (shipped)": Real(True, "euler"),
+        "batched rk2": Real(True, "rk2"),
+        "batched rk4": Real(True, "rk4"),
+        "per-point euler (filterpy loop)": Real(False, "euler"),
+        "per-point rk4 (filterpy loop)": Real(False, "rk4"),
+        "trivial model (filterpy floor)": Trivial(),
+    }
+    wall = {k: np.empty(a.steps) for k in variants}
+    cpu = {k: np.empty(a.steps) for k in variants}
+    if a.no_gc:
+        gc.disable()
+    try:
+        for i, s in enumerate(data):
+            for name, v in variants.items():
+                c0 = time.thread_time_ns()
+                t0 = time.perf_counter_ns()
+                v.step(s)
+                t1 = time.perf_counter_ns()
+                c1 = time.thread_time_ns()
+                wall[name][i] = (t1 - t0) / 1e3
+                cpu[name][i] = (c1 - c0) / 1e3
+    finally:
+        gc.enable()
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    print(f"{a.steps} steps per variant, interleaved; load average {load:.2f} on {os.cpu_count()} cpus; "
+          f"gc {'off' if a.no_gc else 'on'}")
+    hdr = (f"{'variant':34s} {'wall med':>9s} {'wall p99':>9s} {'wall max':>9s} "
+           f"{'cpu min':>8s} {'cpu med':>8s} {'cpu p99':>8s}  [us]")
+    print(hdr)
+    print("-" * len(hdr))
+    for name in variants:
+        w, c = wall[name], cpu[name]
+        print(f"{name:34s} {np.median(w):9.0f} {np.percentile(w, 99):9.0f} {w.max():9.0f} "
+              f"{c.min():8.0f} {np.median(c):8.0f} {np.percentile(c, 99):8.0f}")
+    w = wall["batched euler (shipped)"]
+    ok = np.percentile(w, 99) < 1000.0
+    print(f"shipped p99 wall {np.percentile(w, 99):.0f} us: {'meets' if ok else 'MISSES'} the 1 ms target; "
+          f"speed-up over per-point (median) x{np.median(wall['per-point euler (filterpy loop)']) / np.median(w):.1f}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

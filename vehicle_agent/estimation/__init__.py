@@ -1,0 +1,10 @@
+"""Sideslip estimators: the paper's open-loop integrator (baseline) and a UKF on the paper's model."""
+from .integrator import BetaIntegrator
+from .ukf import (
+    FLAGS, MEAS_NAMES, STATE_NAMES, SideslipUKF, TuningError, UkfEstimate, UkfMeasurement, UkfTuning,
+)
+
+__all__ = [
+    "BetaIntegrator", "SideslipUKF", "UkfTuning", "UkfMeasurement", "UkfEstimate", "TuningError",
+    "FLAGS", "STATE_NAMES", "MEAS_NAMES",
+]
