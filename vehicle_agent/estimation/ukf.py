@@ -179,7 +179,12 @@ class UkfTuning:
     @classmethod
     def default(cls) -> "UkfTuning":
         """The tuning shipped in vehicle_agent/estimation/ukf_tuning.toml."""
-        text = resources.files(__package__).joinpath("ukf_tuning.toml").read_text()
+        try:
+            text = resources.files(__package__).joinpath("ukf_tuning.toml").read_text()
+        except OSError as exc:
+            raise TuningError(
+                f"the packaged ukf_tuning.toml is missing ({exc}); is 'estimation/*.toml' in the "
+                "vehicle_agent package-data?") from exc
         return cls.from_dict(tomllib.loads(text))
 
     def with_(self, **kw) -> "UkfTuning":
