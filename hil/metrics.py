@@ -41,6 +41,7 @@ class RunSeries:
     beta_est: np.ndarray | None = None  # the agent's UKF estimate, NaN where missing
     beta_std: np.ndarray | None = None
     beta_int: np.ndarray | None = None  # the paper's integrator
+    v: np.ndarray | None = None  # truth lateral speed (for the speed mask of estimator errors)
 
 
 def hold_mask(t: np.ndarray, phase: list[str], window_s: float) -> np.ndarray:
@@ -87,15 +88,21 @@ def table(s: RunSeries, window_s: float = DEFAULT_WINDOW_S) -> dict:
     }
 
 
+BETA_MIN_SPEED = 0.5  # m/s: below this beta = atan2(v, u) is undefined noise (a car at rest has any beta)
+
+
 def estimator_errors(s: RunSeries, window_s: float = DEFAULT_WINDOW_S) -> dict:
-    """beta estimate vs truth, over the whole run (where the estimate exists) and over the holds."""
+    """beta estimate vs truth, over the whole run (where the estimate exists and the car moves faster
+    than BETA_MIN_SPEED) and over the holds."""
     out = {}
     m_hold = hold_mask(s.t, s.phase, window_s)
+    speed = np.hypot(s.u, s.v) if s.v is not None else np.abs(s.u)
+    moving = speed > BETA_MIN_SPEED
     for name, est in (("beta_est", s.beta_est), ("beta_int", s.beta_int)):
         if est is None:
             continue
         e = np.degrees(_wrap(est - s.beta))
-        ok = np.isfinite(e)
+        ok = np.isfinite(e) & moving
         if ok.any():
             out[f"{name}_rmse_deg"] = float(np.sqrt(np.mean(e[ok] ** 2)))
         oh = ok & m_hold

@@ -52,7 +52,11 @@ class ODriveEmulator:
         self.heartbeat_on = True  # fault injection: motor-heartbeat-loss
         self.rx_frames = 0
         self.rx_rejected = 0
-        self._next = {"hb": t0, "fb": t0, "bus": t0}
+        # Slow cyclic messages start at a node-dependent phase, as independent
+        # controllers powered up at different instants would: four heartbeats
+        # in the same 5 ms period would be a load spike no real bus sees.
+        ph = (cfg.node_id % 4) / 4.0
+        self._next = {"hb": t0 + ph / cfg.heartbeat_hz, "fb": t0, "bus": t0 + ph / cfg.bus_hz}
         self._due = t0
         self.pos_rev = 0.0
         self._pos_t = t0

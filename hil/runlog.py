@@ -93,7 +93,7 @@ def load_series(path: str, vehicle_id: Optional[str] = None) -> RunSeries:
         t=(tt - tt[0]) * 1e-9, phase=phase, ref_u=ref[:, 0], ref_beta=ref[:, 1], ref_r=ref[:, 2],
         u=arr("u"), beta=arr("beta"), r=arr("r"),
         tau=np.array([d["tau"] for d in truth], float), tau_cmd=np.array([d["tau_cmd"] for d in truth], float),
-        X=arr("X"), Y=arr("Y"),
+        X=arr("X"), Y=arr("Y"), v=arr("v"),
         beta_est=_state_field(states, idx, ok, "beta_est"), beta_std=_state_field(states, idx, ok, "beta_std"),
         beta_int=_state_field(states, idx, ok, "beta_int"),
     )
