@@ -29,6 +29,8 @@ Environment knobs (all optional):
                             shows vmx/svm; without them KVM hangs)
     DRIFT_HIL_VM_CPUS       guest CPUs (default 2)
     DRIFT_HIL_VM_MEMORY     guest memory (default 1G)
+    DRIFT_HIL_VM_VNG_ARGS   extra vng arguments, e.g. "--verbose" (kernel log
+                            then lands in <rwdir>/console.log)
     DRIFT_HIL_VM_FAST_FS    0 = do not re-mount the Python install, venv and
                             repo with 9p cache=loose in the guest (default 1)
 """
@@ -134,9 +136,12 @@ def _which(name: str) -> str | None:
 
 
 def _run(cmd: Sequence[str], *, cwd: Path | None = None, timeout: float = 600.0) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        list(cmd), cwd=cwd, capture_output=True, text=True, timeout=timeout, check=False
-    )
+    try:
+        return subprocess.run(list(cmd), cwd=cwd, capture_output=True, text=True, timeout=timeout, check=False)
+    except FileNotFoundError as exc:
+        raise VmSetupError(f"{cmd[0]} not found (needed for: {' '.join(cmd)})") from exc
+    except subprocess.TimeoutExpired as exc:
+        raise VmSetupError(f"{' '.join(cmd)} did not finish within {timeout:.0f} s") from exc
 
 
 def _cache_dir(cache_dir: Path | str | None) -> Path:
@@ -178,7 +183,8 @@ def _apt_install(packages: Sequence[str], needed_for: str) -> None:
         )
     pkgs = sorted(set(packages))
     env = dict(os.environ, DEBIAN_FRONTEND="noninteractive")
-    cmd = ["apt-get", "install", "-y", "-q", "--no-install-recommends", *pkgs]
+    # Another session may hold the dpkg lock for a while; wait instead of failing.
+    cmd = ["apt-get", "install", "-y", "-q", "-o", "DPkg::Lock::Timeout=300", "--no-install-recommends", *pkgs]
     _log("apt-get install " + " ".join(pkgs))
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env, check=False)
     if proc.returncode != 0:
@@ -548,6 +554,9 @@ def run_in_vm(
         cmd[-2:-2] = [f"--qemu-opts={virtfs}"]  # vng wants --qemu-opts last before --exec
     if not kvm_usable():
         cmd.insert(1, "--disable-kvm")
+    extra = shlex.split(os.environ.get("DRIFT_HIL_VM_VNG_ARGS", ""))
+    if extra:
+        cmd[1:1] = extra
     env = dict(os.environ)
     # vng runs virtme-run from PATH; sbin holds depmod/modprobe on Debian.
     env["PATH"] = os.pathsep.join([str(bin_dir), env.get("PATH", ""), *_SBIN_DIRS])
