@@ -93,6 +93,18 @@ def cmd_plant(a) -> int:
     return 0
 
 
+def cmd_demo(a) -> int:
+    from .demo import run_demo
+
+    try:
+        r = run_demo(a.manoeuvre, a.duration, a.out, a.headless, a.seed, a.imu)
+    except (RuntimeError, OSError, ValueError) as e:
+        print(f"hil demo: {e}", file=sys.stderr)
+        return 1
+    print(f"logs: {r['mcap']}" + (f" and {r['rrd']}" if a.headless else ""))
+    return 0
+
+
 def _parse_fault(spec: str):
     from .faults import parse_fault
 
@@ -140,6 +152,19 @@ def build_parser() -> argparse.ArgumentParser:
                    "motor-heartbeat-loss:<wheel>, can-fuzz, agent-stall, estop-zenoh, estop-can")
     p.add_argument("--quiet", action="store_true", help="no progress and no table")
     p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("demo", help="the full stack in real time: virtual car + agent over CAN, ground station "
+                       "over Zenoh, MCAP + Rerun out, metrics printed",
+                       description="Run plant + emulators + vehicle agent in this process on a python-can virtual "
+                       "bus, a ground-station process recording MCAP and streaming to Rerun over loopback Zenoh, "
+                       "command the manoeuvre over Zenoh, stop cleanly and print the paper's table.")
+    p.add_argument("--manoeuvre", choices=["circle", "figure-eight"], default="figure-eight", help="what to fly")
+    p.add_argument("--duration", type=float, default=40.0, help="longest time to wait for the manoeuvre [s]")
+    p.add_argument("--out", default=None, help="run directory (default runs/demo-<time>/ here)")
+    p.add_argument("--headless", action="store_true", help="save a .rrd instead of spawning the Rerun viewer")
+    p.add_argument("--seed", type=int, default=0, help="sensor noise seed")
+    p.add_argument("--imu", choices=["ideal", "default", "realistic"], default="default", help="IMU model")
+    p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser("plant", help="only the virtual car (plant + ODrive and IMU emulators), in real time",
                        description="Run the virtual car in real time on a CAN channel, so a vehicle-agent in "

@@ -477,11 +477,12 @@ def test_missing_motor_heartbeat_faults_after_timeout():
     rig = Rig()
     rig.hb_last[1] = 1.0
     rig.to_running(tau=(0.5,) * 4)
-    outs = rig.until(213, tau_request=(0.5,) * 4)  # t <= 1.06: age <= 0.06
-    assert outs[-1].state is State.RUNNING and rig.ts[-1] == 1.06
-    out = rig.step(tau_request=(0.5,) * 4)  # t = 1.065
+    assert S.SafetyLimits().motor_hb_timeout == 0.1
+    outs = rig.until(221, tau_request=(0.5,) * 4)  # t <= 1.10: age <= 0.1
+    assert outs[-1].state is State.RUNNING and rig.ts[-1] == 1.10
+    out = rig.step(tau_request=(0.5,) * 4)  # t = 1.105
     assert out.state is State.FAULTED and out.tau == (0, 0, 0, 0) and not out.axes_closed_loop
-    assert "FR heartbeat 0.065 s old" in out.events[0].reason
+    assert "FR heartbeat 0.105 s old" in out.events[0].reason
 
 
 def test_axis_leaving_closed_loop_faults_in_the_same_step():

@@ -178,8 +178,10 @@ class SafetyLimits:
                                  beyond that and r (the one fed-back signal) is gone
     checksum_burst      3        one corrupt frame is noise on a CAN bus; three within
     checksum_window_s   0.1 s    100 ms means a failing node or harness
-    motor_hb_timeout    0.06 s   3 heartbeat periods at 50 Hz (6 at 100 Hz): one or two lost
-                                 heartbeats are bus arbitration jitter, three are a dead node
+    motor_hb_timeout    0.1 s    5 heartbeat periods at 50 Hz: a dead node is idled within 0.1 s;
+                                 0.06 s (3 periods) tripped the real-time HIL demo on a loaded
+                                 host, where a 25 ms scheduling delay on top of the 20 ms period
+                                 is normal (the ODrive's own watchdog is 0.2 s)
     closed_loop_grace_s 0.5 s    time an axis may take to report CLOSED_LOOP after arming
                                  (state change + next heartbeat; calibrated ODrive: ~20 ms)
     r_max               5 rad/s  the drift holds |r| = 2.8 rad/s; a late pulse switch overshoots
@@ -203,7 +205,7 @@ class SafetyLimits:
     imu_timeout: float = 0.05
     checksum_burst: int = 3
     checksum_window_s: float = 0.1
-    motor_hb_timeout: float = 0.06
+    motor_hb_timeout: float = 0.1
     closed_loop_grace_s: float = 0.5
     r_max: float = 5.0
     beta_max: float = math.radians(50.0)

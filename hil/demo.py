@@ -1,0 +1,113 @@
+"""`hil demo`: the whole stack in real time on the virtual car.
+
+One process runs the virtual car (plant + ODrive and IMU emulators) and the
+vehicle agent on a python-can `virtual` bus -- the agent still talks only CAN
+to the plant -- with the agent's Zenoh endpoint on loopback. A separate
+`ground-station` process records MCAP and streams to Rerun; the demo then
+commands arm and a manoeuvre over Zenoh (`ground-station cmd`), waits for it
+to finish, disarms, stops everything cleanly and prints the metrics table.
+"""
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Optional
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _gs(*args: str) -> list[str]:
+    return [sys.executable, "-m", "ground_station.cli", *args]
+
+
+def run_demo(manoeuvre: str = "figure-eight", duration: float = 40.0, out: Optional[str] = None,
+             headless: bool = True, seed: int = 0, imu: str = "default", vehicle: str = "car0",
+             log=print) -> dict:
+    from vehicle_agent.can_io import CanIO, open_bus
+    from vehicle_agent.clock import MonotonicClock
+    from vehicle_agent.loop import Agent, AgentConfig
+    from vehicle_agent.odrive_driver import ODriveDriver
+    from vehicle_agent.telemetry import AgentLink, LinkConfig
+
+    from .plant_rt import run_plant
+    from .report import report
+
+    run_dir = Path(out or Path("runs") / time.strftime("demo-%Y%m%d-%H%M%S"))
+    run_dir.mkdir(parents=True, exist_ok=True)
+    mcap_path, rrd_path = run_dir / "run.mcap", run_dir / "run.rrd"
+    ep = f"tcp/127.0.0.1:{free_port()}"  # the agent listens here
+    ep_truth = f"tcp/127.0.0.1:{free_port()}"  # the virtual car's truth publisher listens here (peers do not
+    # forward each other's data, so the ground station connects to both)
+    chan = f"virtual:demo-{os.getpid()}"
+    stop = threading.Event()
+    clock = MonotonicClock()
+    log(f"hil demo: {manoeuvre} on the virtual car; agent Zenoh endpoint {ep}; logs in {run_dir}/")
+    plant = threading.Thread(target=run_plant, name="plant", daemon=True,
+                             kwargs=dict(channel=chan, vehicle_id=vehicle, seed=seed, imu=imu,
+                                         zenoh_listen=(ep_truth,), stop_event=stop))
+    link = AgentLink(LinkConfig(vehicle_id=vehicle, listen=(ep,)), clock_ns=lambda: int(clock.now() * 1e9))
+    agent = Agent(AgentConfig(vehicle_id=vehicle), CanIO(open_bus(chan), ODriveDriver()), link, clock)
+    agent_thread = threading.Thread(target=agent.run_realtime, args=(stop.is_set,), name="agent", daemon=True)
+    agent_thread.start()
+    plant.start()
+    rerun = f"save:{rrd_path}" if headless else "spawn"
+    gs = subprocess.Popen(_gs("--connect", ep, "--connect", ep_truth, "--vehicle", vehicle, "--record", str(mcap_path), "--rerun", rerun,
+                              "--duration", str(duration + 15)), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                          text=True)
+    result = {"dir": str(run_dir), "mcap": str(mcap_path), "rrd": str(rrd_path), "replies": []}
+    try:
+        # the agent refuses to arm until it hears the ground station's heartbeat and has calibrated its gyro
+        t_end = time.monotonic() + 15
+        while agent.link_t is None and time.monotonic() < t_end:
+            time.sleep(0.05)
+        if agent.link_t is None:
+            raise RuntimeError("the ground station never connected (no heartbeat within 15 s)")
+        time.sleep(1.0)
+        for verb in ("arm", manoeuvre):
+            r = subprocess.run(_gs("cmd", verb, "--connect", ep, "--vehicle", vehicle, "--timeout", "5"),
+                               capture_output=True, text=True, timeout=30)
+            log(f"  ground-station cmd {verb}: {(r.stdout or r.stderr).strip()}")
+            result["replies"].append((verb, r.returncode))
+            if r.returncode != 0:
+                raise RuntimeError(f"{verb} was not accepted")
+            time.sleep(0.2)
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < duration:  # until the manoeuvre is over (back to armed) or the duration
+            time.sleep(0.25)
+            if agent.plan is None and agent.sup.state.value in ("armed", "faulted", "disarmed"):
+                break
+        log(f"  manoeuvre finished after {time.monotonic() - t0:.1f} s, supervisor {agent.sup.state.value}")
+        subprocess.run(_gs("cmd", "disarm", "--connect", ep, "--vehicle", vehicle, "--timeout", "5"),
+                       capture_output=True, text=True, timeout=30)
+        time.sleep(0.5)
+    finally:
+        if gs.poll() is None:
+            gs.send_signal(signal.SIGINT)
+        try:
+            gs_out, _ = gs.communicate(timeout=30)
+        except subprocess.TimeoutExpired:
+            gs.kill()
+            gs_out, _ = gs.communicate()
+        stop.set()
+        agent_thread.join(timeout=5)
+        plant.join(timeout=5)
+        agent.io.close()
+        link.close()
+        result["gs_output"] = gs_out
+        result["gs_returncode"] = gs.returncode
+    for line in (gs_out or "").strip().splitlines()[-6:]:
+        log(f"  [ground-station] {line}")
+    text, tab = report(str(mcap_path))
+    result["table"] = tab
+    log(text)
+    return result
