@@ -497,7 +497,7 @@ def run_in_vm(
     shutdown on top and kills qemu if even that runs out. ``rwdir`` (created
     if missing; a fresh folder under the cache if None) receives the guest's
     files: output.log, rc, started, command.sh, guest.sh, console.log. It must
-    not be under /tmp, which the guest mounts as its own tmpfs.
+    not be under /tmp: the guest overlays /tmp, so its writes there never reach the host.
     """
     kernel = kernel or ensure_kernel(cache_dir)
     bin_dir = venv_bin()
@@ -508,7 +508,7 @@ def run_in_vm(
         rw = Path(rwdir).expanduser().resolve()
         rw.mkdir(parents=True, exist_ok=True)
     if rw == Path("/tmp") or Path("/tmp") in rw.parents:
-        raise VmError(f"rwdir {rw} is under /tmp, which the guest hides behind its own tmpfs")
+        raise VmError(f"rwdir {rw} is under /tmp; the guest overlays /tmp, so its writes there never reach the host")
     for stale in ("rc", "rc.tmp", "started", "output.log"):
         (rw / stale).unlink(missing_ok=True)
     workdir = Path(cwd).resolve() if cwd else repo_root()
