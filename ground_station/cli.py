@@ -1,0 +1,329 @@
+"""`ground-station`: record a car's telemetry, watch it in Rerun, command it, report on a log."""
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import sys
+import threading
+import time
+from typing import Optional, Sequence
+
+from protocol import keys
+
+from . import commands as gc
+from .zconf import ConfigError, ConnectError, open_session
+
+EXIT_OK = 0
+EXIT_FAIL = 1
+EXIT_USAGE = 2
+EXIT_NO_REPLY = 3
+EXIT_CONFIG = 78
+
+EXIT_CODES = """exit status:
+  0   recording finished cleanly / command accepted / report printed
+  1   command rejected by the agent / runtime failure (cannot open the session or the output file,
+      report on a log without HIL truth)
+  2   usage error (bad flag or value)
+  3   cmd: no reply (no agent, or it did not answer within --timeout)
+  78  unusable Zenoh config file (--config)"""
+
+DESCRIPTION = """\
+Ground station for drift-hil cars, over Zenoh.
+
+  ground-station [options]                 record: MCAP + optional Rerun, heartbeats, link status
+  ground-station [options] cmd VERB ...    send one command (arm, circle, estop, ...) and print the reply
+  ground-station report LOG.mcap ...       the paper's metrics table for a recorded HIL run
+
+The recorder subscribes to drift/<vid>/telemetry/**, hil/<vid>/truth and
+can/<vid>/frames (--vehicle '*': every car), writes every payload after a
+validating decode to MCAP (topic = key), adds Foxglove PoseInFrame and Log
+channels, sends a heartbeat to the car at 10 Hz, prints a line when the car's
+agent appears or goes away, and prints per-topic lost-message counts (from
+seq gaps) at exit. It stops on SIGINT/SIGTERM or after --duration and always
+finishes the MCAP file."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """One-line usage errors (exit 2), as every drift-hil CLI."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        sys.stderr.write(f"{self.prog}: error: {message} (see --help)\n")
+        raise SystemExit(EXIT_USAGE)
+
+
+def _positive_float(s: str) -> float:
+    try:
+        v = float(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {s!r}") from None
+    if not v > 0 or v != v or v == float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a positive number, got {s!r}")
+    return v
+
+
+def _nonneg_float(s: str) -> float:
+    try:
+        v = float(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {s!r}") from None
+    if not v >= 0 or v == float("inf"):
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {s!r}")
+    return v
+
+
+def _positive_int(s: str) -> int:
+    try:
+        v = int(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {s!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {s!r}")
+    return v
+
+
+def _vehicle(allow_all: bool):
+    def check(s: str) -> str:
+        if allow_all and s == "*":
+            return s
+        try:
+            return keys.validate_vehicle_id(s)
+        except keys.KeyExprError as e:
+            raise argparse.ArgumentTypeError(str(e)) from None
+    return check
+
+
+def _rerun_spec(s: str) -> str:
+    from .rerun_view import RerunError, parse_mode
+
+    try:
+        parse_mode(s)
+    except RerunError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+    return s
+
+
+def _add_zenoh_opts(p: argparse.ArgumentParser, suppress: bool) -> None:
+    d = (lambda v: argparse.SUPPRESS) if suppress else (lambda v: v)
+    p.add_argument("--config", metavar="FILE", default=d(None),
+                   help="Zenoh JSON5 config (deploy/zenoh/ground-station.json5); the flags below override it")
+    p.add_argument("--connect", metavar="ENDPOINT", action="append", default=d([]),
+                   help="endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)")
+    p.add_argument("--listen", metavar="ENDPOINT", action="append", default=d([]),
+                   help="endpoint to listen on (repeatable; default: none)")
+    p.add_argument("--mode", choices=("peer", "client"), default=d(None),
+                   help="Zenoh mode (default: the config file's, else peer)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="ground-station", description=DESCRIPTION, epilog=EXIT_CODES,
+                formatter_class=argparse.RawDescriptionHelpFormatter)
+    _add_zenoh_opts(p, suppress=False)
+    p.add_argument("--vehicle", type=_vehicle(True), default=None,
+                   help="vehicle id to record, or '*' for every vehicle (default car0)")
+    rec = p.add_argument_group("recording (no subcommand)")
+    rec.add_argument("--record", metavar="PATH|off", default=None,
+                     help="MCAP output file (default: drift-<vehicle>-<UTC time>.mcap here); off: no file")
+    rec.add_argument("--rerun", metavar="MODE", type=_rerun_spec, default="off",
+                     help="spawn | connect[:URL] | save:FILE.rrd | off (default off)")
+    rec.add_argument("--duration", metavar="S", type=_positive_float, default=None,
+                     help="stop after S seconds (default: until SIGINT/SIGTERM)")
+    rec.add_argument("--no-heartbeat", action="store_true",
+                     help="passive observer: send no heartbeat and declare no liveliness token")
+    rec.add_argument("--heartbeat-hz", metavar="HZ", type=_positive_float, default=10.0,
+                     help="heartbeat rate (default 10)")
+    rec.add_argument("--pose-hz", metavar="HZ", type=_nonneg_float, default=50.0,
+                     help="rate of the derived foxglove.PoseInFrame channels, 0 = every message (default 50)")
+    rec.add_argument("--queue", metavar="N", type=_positive_int, default=200_000,
+                     help="receive queue bound; beyond it messages are dropped and counted (default 200000)")
+    rec.add_argument("--status", metavar="S", type=_nonneg_float, default=0.0,
+                     help="print a status line every S seconds (default 0: only link changes and the summary)")
+    sub = p.add_subparsers(dest="command", metavar="{cmd,report}",
+                           description="without a subcommand, ground-station records")
+    c = sub.add_parser("cmd", help="send one command and print the reply", epilog=EXIT_CODES,
+                       formatter_class=argparse.RawDescriptionHelpFormatter,
+                       description="Send VERB to the car (a Zenoh get on drift/<vehicle>/cmd/<verb>) and print "
+                                   "the agent's reply.")
+    c.add_argument("verb", choices=gc.COMMAND_VERBS, metavar="VERB", help=" | ".join(gc.COMMAND_VERBS))
+    _add_zenoh_opts(c, suppress=True)
+    c.add_argument("--vehicle", type=_vehicle(False), default=argparse.SUPPRESS, help="vehicle id (default car0)")
+    c.add_argument("--arg", metavar="K=V", action="append", default=[],
+                   help="command argument (repeatable); V is JSON if it parses (2.1, true, \"x\"), else a string")
+    c.add_argument("--timeout", metavar="S", type=_positive_float, default=2.0,
+                   help="how long to wait for the agent and its reply (default 2)")
+    rp = sub.add_parser("report", help="metrics table of a recorded HIL run (needs the hil package)",
+                        epilog=EXIT_CODES, formatter_class=argparse.RawDescriptionHelpFormatter,
+                        description="The paper's error table (hil.report) for a recorded run: truth from "
+                                    "hil/<vid>/truth against the reference in drift/<vid>/telemetry/state, over the "
+                                    "hold phases. Logs of the real car have no truth: use --summary for those.")
+    rp.add_argument("log", metavar="LOG.mcap", help="an MCAP file written by ground-station or hil")
+    rp.add_argument("--json", action="store_true", help="print the metrics as JSON")
+    rp.add_argument("--window", metavar="S", type=_nonneg_float, default=None,
+                    help="seconds excluded after each hold starts (default: hil's)")
+    rp.add_argument("--plot", metavar="PNG", default=None, help="also write the paper-style plot")
+    rp.add_argument("--vehicle", type=_vehicle(False), default=argparse.SUPPRESS,
+                    help="vehicle to report (default: the only one in the log)")
+    rp.add_argument("--summary", action="store_true",
+                    help="print the log's channels and counts instead (works for any log)")
+    return p
+
+
+# --- record -----------------------------------------------------------------
+
+def default_record_path(vehicle: str) -> str:
+    stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime())
+    return f"drift-{'all' if vehicle == '*' else vehicle}-{stamp}.mcap"
+
+
+def cmd_record(a: argparse.Namespace) -> int:
+    from protocol.mcap_log import McapLogWriter
+
+    from .recorder import LogSink, Recorder, RecorderConfig
+
+    stop = threading.Event()
+
+    def on_signal(signum, frame):  # noqa: ARG001
+        stop.set()
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, on_signal)
+
+    try:
+        session = open_session(a.config, a.connect, a.listen, a.mode)
+    except ConfigError as e:
+        print(f"ground-station: {e}", file=sys.stderr)
+        return EXIT_CONFIG
+    except ConnectError as e:
+        print(f"ground-station: {e}", file=sys.stderr)
+        return EXIT_FAIL
+    writer = view = None
+    try:
+        path = a.record if a.record is not None else default_record_path(a.vehicle)
+        if path != "off":
+            try:
+                writer = McapLogWriter(path, profile="drift-hil")
+            except OSError as e:
+                print(f"ground-station: cannot write {path}: {e.strerror or e}", file=sys.stderr)
+                return EXIT_FAIL
+            writer.add_metadata("recording", {"vehicle": a.vehicle, "started_utc": time.strftime(
+                "%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "zenoh_config": a.config or "", "connect": ",".join(a.connect)})
+        if a.rerun != "off":
+            from .rerun_view import RerunError, RerunView
+
+            try:
+                view = RerunView(a.rerun)
+            except RerunError as e:
+                print(f"ground-station: {e}; continuing without Rerun", file=sys.stderr)
+        sink = LogSink(writer, view, pose_hz=a.pose_hz, out=lambda s: print(s, flush=True))
+        cfg = RecorderConfig(vehicle=a.vehicle, heartbeat_hz=0.0 if a.no_heartbeat else a.heartbeat_hz,
+                             queue_size=a.queue, status_interval_s=a.status)
+        rec = Recorder(session, cfg, sink, out=lambda s: print(s, flush=True))
+        writer = None  # owned by the sink from here on; rec.stop() finishes it
+        try:
+            print(f"ground-station: recording {', '.join(rec.subscriptions)} -> {path}"
+                  + (f", rerun {a.rerun}" if view else "")
+                  + ("" if a.no_heartbeat else f"; heartbeat {a.heartbeat_hz:g} Hz as {cfg.sender}"), flush=True)
+            deadline = None if a.duration is None else time.monotonic() + a.duration
+            while not stop.is_set():
+                left = 0.5 if deadline is None else deadline - time.monotonic()
+                if left <= 0:
+                    break
+                stop.wait(min(left, 0.5))
+        finally:
+            summary = rec.stop()
+    finally:
+        if writer is not None:
+            writer.close()
+        try:
+            session.close()
+        except Exception:
+            pass
+    print(f"ground-station: {summary['received']} messages, {summary['written']} written, "
+          f"lost {summary['lost_total']} (seq gaps), dropped here {summary['gs_dropped_total']}, "
+          f"undecodable {sum(summary['undecodable'].values())}", flush=True)
+    print(sink.seq.format(summary["gs_dropped"]), flush=True)
+    if path != "off":
+        print(f"ground-station: wrote {path}", flush=True)
+    return EXIT_OK
+
+
+# --- cmd --------------------------------------------------------------------
+
+def cmd_cmd(a: argparse.Namespace) -> int:
+    from .recorder import default_sender
+
+    try:
+        args = gc.parse_args_kv(a.arg)
+    except gc.ArgError as e:
+        print(f"ground-station cmd: error: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    t0 = time.monotonic()
+    try:
+        session = open_session(a.config, a.connect, a.listen, a.mode, connect_timeout_s=a.timeout)
+    except ConfigError as e:
+        print(f"ground-station cmd: {e}", file=sys.stderr)
+        return EXIT_CONFIG
+    except ConnectError as e:
+        print(f"ground-station cmd: {e}", file=sys.stderr)
+        return EXIT_NO_REPLY
+    try:
+        left = max(0.1, a.timeout - (time.monotonic() - t0))
+        res = gc.send_command(session, a.vehicle, a.verb, args, left, sender=default_sender())
+    finally:
+        session.close()
+    print(res.text, file=sys.stdout if res.code in (EXIT_OK, EXIT_FAIL) else sys.stderr, flush=True)
+    return res.code
+
+
+# --- report -----------------------------------------------------------------
+
+def cmd_report(a: argparse.Namespace) -> int:
+    if not os.path.exists(a.log):
+        print(f"ground-station report: no such file: {a.log}", file=sys.stderr)
+        return EXIT_FAIL
+    if a.summary:
+        from protocol.mcap_log import McapLogError, summarize
+
+        try:
+            print(summarize(a.log).format())
+        except (McapLogError, OSError) as e:
+            print(f"ground-station report: {e}", file=sys.stderr)
+            return EXIT_FAIL
+        return EXIT_OK
+    try:
+        from hil.report import report  # lazily: ground_station itself depends on protocol only
+    except ImportError as e:
+        print(f"ground-station report: needs the hil package (part of drift-hil), which is not importable: {e}",
+              file=sys.stderr)
+        return EXIT_FAIL
+    kw = {} if a.window is None else {"window_s": a.window}
+    try:
+        text, _ = report(a.log, as_json=a.json, plot_out=a.plot, vehicle_id=a.vehicle, **kw)
+    except (ValueError, KeyError, OSError) as e:
+        print(f"ground-station report: {a.log}: {e}", file=sys.stderr)
+        return EXIT_FAIL
+    except Exception as e:  # McapLogError and friends: one line, not a traceback
+        print(f"ground-station report: {a.log}: {type(e).__name__}: {e}", file=sys.stderr)
+        return EXIT_FAIL
+    print(text)
+    return EXIT_OK
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    p = build_parser()
+    a = p.parse_args(argv)
+    command = a.command or "record"
+    if command == "cmd":
+        if a.vehicle == "*":
+            p.error("cmd needs one vehicle id, not '*'")
+        a.vehicle = a.vehicle or "car0"
+        return cmd_cmd(a)
+    if command == "report":
+        if a.vehicle == "*":
+            p.error("report takes one vehicle id, not '*' (omit --vehicle for the only one in the log)")
+        return cmd_report(a)  # vehicle None: the only vehicle in the log
+    a.vehicle = a.vehicle or "car0"
+    return cmd_record(a)
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,763 @@
+"""The agent's network side: telemetry out, commands and heartbeats in.
+
+Two links with one interface (publish / poll_commands / stats / close):
+
+- ``AgentLink`` speaks Zenoh (DESIGN.md "Zenoh"): one publisher per
+  telemetry stream, one queryable per command verb, a subscriber for the
+  ground station's heartbeat, and the liveliness token
+  ``drift/<vid>/alive/agent``.
+- ``LocalLink`` has no network at all, for lockstep runs: ``publish`` hands
+  the message to a callback (or keeps it), and ``submit`` injects a
+  command or heartbeat through the *same* validation code (``CommandDesk``)
+  the Zenoh queryables use, so in a lockstep scenario a lost link is a
+  heartbeat that really does not arrive.
+
+Why the shape:
+
+- ``publish`` never blocks the control loop. It stamps the per-stream
+  ``seq``, applies decimation and puts the message on a bounded queue that a
+  publisher thread drains (encoding happens there, not in the loop); when
+  the queue is full the message is dropped and counted. ``seq`` is stamped by
+  the link (the loop's value is ignored) *after* decimation and *before*
+  the queue, so a decimated stream has no seq gaps while a message dropped
+  here or anywhere downstream shows up as a gap at the recorder.
+  ``publish`` takes ownership of the message: do not mutate it afterwards.
+- A command query is never held inside a Zenoh callback. The callback
+  validates the payload and either rejects it at once (garbage, unknown
+  verb, verb that does not match the key: a rejection reply, a counter,
+  nothing else) or parks it as a ``PendingCommand`` for the loop, with a
+  deadline. The loop answers it from ``poll_commands``; a command the loop
+  has not answered by its deadline (``reply_timeout_s``, 0.5 s) gets
+  "timeout: control loop did not answer", and a command that timed out
+  before the loop polled it is never handed to the loop (so a ground station
+  told "timeout" cannot have the car act on it later). Blocking the callback
+  instead would block the callback's thread, fill Zenoh's 256-deep handler
+  FIFO behind it, and stall the session.
+- Replies leave from the publisher thread too (``Query.reply`` may block
+  under congestion), so ``PendingCommand.reply`` is as cheap as ``publish``.
+  Each accepted-or-not answer from the loop is also published on
+  ``drift/<vid>/telemetry/cmd_reply`` so every recorder logs it;
+  the link's own rejections of garbage are only replied and counted.
+
+Threading: call ``publish``, ``poll_commands`` and ``PendingCommand.reply``
+from one thread (the control loop). Zenoh callbacks only touch the
+``CommandDesk`` (locked) and its counters.
+
+In the loop, once per period::
+
+    for pc in link.poll_commands():
+        if pc.is_heartbeat:
+            supervisor.heartbeat(pc.received_ns)      # never replied to
+        else:
+            ok, why = supervisor.command(pc.cmd.verb, pc.cmd.args)
+            pc.reply(ok, why)                          # within reply_timeout_s of arrival
+    link.publish(State(...)); link.publish(TorqueCmd(...))   # seq is stamped by the link
+"""
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import json
+import logging
+import queue
+import threading
+import time
+from collections import deque
+from concurrent.futures import Future
+from dataclasses import dataclass, field
+from typing import Any, Callable, Optional, Union
+
+from protocol import keys
+from protocol import messages as m
+
+log = logging.getLogger("vehicle_agent.telemetry")
+
+COMMAND_VERBS: tuple[str, ...] = tuple(v for v in keys.VERBS if v != keys.HEARTBEAT_VERB)
+TIMEOUT_REASON = "timeout: control loop did not answer"
+_ENC = json.JSONEncoder(ensure_ascii=True, allow_nan=False, separators=(",", ":"), check_circular=False)
+
+
+class LinkError(RuntimeError):
+    """The link cannot be set up (bad config file, endpoint in use, bad vehicle id...)."""
+
+
+@dataclass(frozen=True)
+class LinkConfig:
+    """How the agent joins the Zenoh network and shapes its telemetry.
+
+    config_file is a Zenoh JSON5 file (deploy/zenoh/agent.json5 style);
+    listen / connect given here override its endpoints when non-empty; mode
+    overrides the file's mode unless it is the default "peer". Multicast scouting and gossip are
+    always turned off. decimation maps a stream to "publish every Nth".
+    """
+
+    vehicle_id: str = "car0"
+    listen: tuple[str, ...] = ()
+    connect: tuple[str, ...] = ()
+    mode: str = "peer"
+    config_file: Optional[str] = None
+    decimation: dict[str, int] = field(default_factory=dict)
+    queue_size: int = 4096
+    reply_timeout_s: float = 0.5
+    inbox_size: int = 256  # commands + heartbeats waiting for the loop
+
+    def validated(self) -> "LinkConfig":
+        """Raise LinkError for anything that would fail later and less clearly."""
+        try:
+            keys.validate_vehicle_id(self.vehicle_id)
+        except keys.KeyExprError as e:
+            raise LinkError(str(e)) from None
+        if self.mode not in ("peer", "client", "router"):
+            raise LinkError(f"mode must be peer, client or router, got {self.mode!r}")
+        for stream, n in self.decimation.items():
+            if stream not in keys.TELEMETRY_STREAMS:
+                raise LinkError(f"decimation: unknown stream {stream!r}; known: {', '.join(keys.TELEMETRY_STREAMS)}")
+            if not isinstance(n, int) or isinstance(n, bool) or n < 1:
+                raise LinkError(f"decimation[{stream!r}] must be an int >= 1, got {n!r}")
+        if self.queue_size < 1 or self.inbox_size < 1:
+            raise LinkError("queue_size and inbox_size must be >= 1")
+        if not self.reply_timeout_s > 0:
+            raise LinkError(f"reply_timeout_s must be > 0, got {self.reply_timeout_s!r}")
+        return self
+
+
+# --- commands: the validation path shared by both links --------------------
+
+class PendingCommand:
+    """One command (or heartbeat) received from a ground station, for the loop.
+
+    received_ns is the link clock at arrival (the ground station's t_ns is
+    on another clock). reply() answers the query; heartbeats are never
+    answered, so reply() on one does nothing.
+    """
+
+    __slots__ = ("cmd", "received_ns", "deadline_ns", "_desk", "_respond", "_done", "_polled")
+
+    def __init__(self, cmd: m.Command, received_ns: int, deadline_ns: int, desk: "CommandDesk",
+                 respond: Optional[Callable[[m.CommandReply], None]]):
+        self.cmd = cmd
+        self.received_ns = received_ns
+        self.deadline_ns = deadline_ns
+        self._desk = desk
+        self._respond = respond
+        self._done = respond is None
+        self._polled = False
+
+    @property
+    def is_heartbeat(self) -> bool:
+        return self.cmd.verb == keys.HEARTBEAT_VERB
+
+    @property
+    def answered(self) -> bool:
+        return self._done
+
+    def reply(self, accepted: bool, reason: str) -> None:
+        """Answer the ground station (and publish the reply on telemetry/cmd_reply)."""
+        if self.is_heartbeat:
+            return
+        self._desk._finish(self, bool(accepted), str(reason), from_loop=True)
+
+    def __repr__(self) -> str:
+        return f"PendingCommand({self.cmd.verb!r} seq={self.cmd.seq} from {self.cmd.sender!r})"
+
+
+def _rejection_kind(payload: Any, e: m.MessageError) -> str:
+    """Tell "unknown verb" apart from other garbage, for the counters."""
+    try:
+        obj = m.parse_json(payload)
+    except m.MessageError:
+        return "bad_payload"
+    if isinstance(obj, dict) and isinstance(obj.get("verb"), str) and obj["verb"] not in keys.VERBS:
+        return "unknown_verb"
+    return "bad_payload"
+
+
+class CommandDesk:
+    """Validates incoming command payloads and tracks them until answered.
+
+    Both links feed it: ``on_query`` for a command addressed to
+    ``drift/<vid>/cmd/<key_verb>`` with a way to respond, ``on_heartbeat`` for
+    a put on the heartbeat key. ``poll`` hands the loop what is waiting,
+    ``expire`` answers what is overdue. All methods are thread-safe.
+
+    publish_reply(reply, respond) is how an answer from the loop leaves:
+    the link stamps and publishes it, then calls respond with the stamped
+    reply. reject(reply, respond) is for the desk's own rejections (not
+    published as telemetry).
+    """
+
+    def __init__(self, vehicle_id: str, clock_ns: Callable[[], int], reply_timeout_s: float, inbox_size: int,
+                 publish_reply: Callable[[m.CommandReply, Callable[[m.CommandReply], None]], None],
+                 reject: Callable[[m.CommandReply, Callable[[m.CommandReply], None]], None]):
+        self.vehicle_id = vehicle_id
+        self._clock = clock_ns
+        self._timeout_ns = int(reply_timeout_s * 1e9)
+        self._inbox_size = inbox_size
+        self._publish_reply = publish_reply
+        self._reject = reject
+        self._lock = threading.Lock()
+        self._inbox: deque[PendingCommand] = deque()
+        self._outstanding: list[PendingCommand] = []  # polled by the loop, not answered yet
+        self._reject_seq = itertools.count()
+        self.rejected: dict[str, int] = {}
+        self.commands = 0
+        self.heartbeats = 0
+        self.heartbeats_dropped = 0
+        self.timeouts = 0
+        self.late_replies = 0
+        self.expired_unpolled = 0
+        self.closed = False
+
+    # inputs
+
+    def on_query(self, key_verb: str, payload: Any, respond: Callable[[m.CommandReply], None]) -> Optional[PendingCommand]:
+        """A command query arrived; returns the PendingCommand, or None if rejected at once."""
+        if key_verb not in COMMAND_VERBS:
+            raise ValueError(f"no command queryable for verb {key_verb!r} (heartbeats go to on_heartbeat)")
+        if payload is None or len(payload) == 0:
+            self._refuse("no_payload", key_verb, "bad command: empty payload (expected a drift.Command)", None, respond)
+            return None
+        try:
+            cmd = m.Command.decode(payload)
+        except m.MessageError as e:
+            self._refuse(_rejection_kind(payload, e), key_verb, f"bad command: {e.reason}", None, respond)
+            return None
+        if cmd.verb != key_verb:
+            self._refuse("verb_mismatch", key_verb,
+                         f"bad command: payload verb {cmd.verb!r} does not match key verb {key_verb!r}", cmd, respond)
+            return None
+        now = self._clock()
+        pc = PendingCommand(cmd, now, now + self._timeout_ns, self, respond)
+        with self._lock:
+            if self.closed:
+                full = "link closing"
+            elif len(self._inbox) >= self._inbox_size:
+                full = "busy: command queue full (control loop not polling?)"
+            else:
+                full = ""
+                self._inbox.append(pc)
+                self.commands += 1
+        if full:
+            pc._done = True
+            self._refuse("closing" if self.closed else "busy", key_verb, full, cmd, respond)
+            return None
+        return pc
+
+    def on_heartbeat(self, payload: Any) -> Optional[PendingCommand]:
+        try:
+            cmd = m.Command.decode(payload if payload is not None else b"")
+        except m.MessageError:
+            self._count("bad_heartbeat")
+            return None
+        if cmd.verb != keys.HEARTBEAT_VERB:
+            self._count("bad_heartbeat")
+            return None
+        now = self._clock()
+        pc = PendingCommand(cmd, now, now + self._timeout_ns, self, None)
+        with self._lock:
+            if self.closed or len(self._inbox) >= self._inbox_size:
+                self.heartbeats_dropped += 1
+                return None
+            self._inbox.append(pc)
+            self.heartbeats += 1
+        return pc
+
+    # the loop's side
+
+    def poll(self) -> list[PendingCommand]:
+        """Everything waiting for the loop, oldest first; overdue commands are answered, not returned."""
+        self.expire()
+        with self._lock:
+            out = list(self._inbox)
+            self._inbox.clear()
+            for pc in out:
+                pc._polled = True
+                if not pc._done:
+                    self._outstanding.append(pc)
+        return out
+
+    def expire(self) -> int:
+        """Answer every command past its deadline with the timeout reason; returns how many."""
+        now = self._clock()
+        late: list[PendingCommand] = []
+        with self._lock:
+            if self._inbox and any(not pc._done and now >= pc.deadline_ns for pc in self._inbox):
+                keep: deque[PendingCommand] = deque()
+                for pc in self._inbox:
+                    if not pc._done and now >= pc.deadline_ns:
+                        late.append(pc)
+                        self.expired_unpolled += 1
+                    elif pc.is_heartbeat and now >= pc.deadline_ns and len(self._inbox) >= self._inbox_size:
+                        self.heartbeats_dropped += 1  # stale and crowding the inbox
+                    else:
+                        keep.append(pc)
+                self._inbox = keep
+            if self._outstanding:
+                still = []
+                for pc in self._outstanding:
+                    if pc._done:
+                        continue
+                    (late if now >= pc.deadline_ns else still).append(pc)
+                self._outstanding = still
+        for pc in late:
+            self._finish(pc, False, TIMEOUT_REASON, from_loop=False)
+        return len(late)
+
+    def close(self, reason: str = "link closing") -> None:
+        """Refuse everything still waiting (the link is going away)."""
+        with self._lock:
+            self.closed = True
+            pending = [pc for pc in list(self._inbox) + self._outstanding if not pc._done]
+            self._inbox.clear()
+            self._outstanding = []
+        for pc in pending:
+            self._finish(pc, False, reason, from_loop=False)
+
+    def pending_count(self) -> int:
+        with self._lock:
+            return sum(1 for pc in self._inbox if not pc._done) + sum(1 for pc in self._outstanding if not pc._done)
+
+    # internals
+
+    def _finish(self, pc: PendingCommand, accepted: bool, reason: str, from_loop: bool) -> None:
+        with self._lock:
+            if pc._done:
+                if from_loop:
+                    self.late_replies += 1
+                return
+            pc._done = True
+            if not from_loop:
+                self.timeouts += reason == TIMEOUT_REASON
+        reply = m.CommandReply(t_ns=self._clock(), seq=0, verb=pc.cmd.verb, accepted=accepted, reason=reason,
+                               req_seq=pc.cmd.seq, req_sender=pc.cmd.sender or None)
+        respond = pc._respond
+        pc._respond = None
+        self._publish_reply(reply, respond)  # type: ignore[arg-type]
+
+    def _count(self, kind: str) -> None:
+        with self._lock:
+            self.rejected[kind] = self.rejected.get(kind, 0) + 1
+
+    def _refuse(self, kind: str, verb: str, reason: str, cmd: Optional[m.Command],
+                respond: Callable[[m.CommandReply], None]) -> None:
+        self._count(kind)
+        reply = m.CommandReply(t_ns=self._clock(), seq=next(self._reject_seq), verb=verb, accepted=False,
+                               reason=reason, req_seq=cmd.seq if cmd else None,
+                               req_sender=(cmd.sender or None) if cmd else None)
+        self._reject(reply, respond)
+
+    def stats(self) -> dict:
+        with self._lock:
+            return {
+                "commands_received": self.commands,
+                "heartbeats_received": self.heartbeats,
+                "heartbeats_dropped": self.heartbeats_dropped,
+                "rejected_commands": dict(self.rejected),
+                "command_timeouts": self.timeouts,
+                "commands_expired_unpolled": self.expired_unpolled,
+                "late_replies": self.late_replies,
+                "commands_pending": sum(1 for pc in self._inbox if not pc._done)
+                + sum(1 for pc in self._outstanding if not pc._done),
+            }
+
+
+# --- seq stamping and decimation (shared) -----------------------------------
+
+class _Stamper:
+    """Per-stream decimation and seq stamping; single producer (the loop) plus rare reply threads."""
+
+    def __init__(self, decimation: dict[str, int]):
+        self._every = {s: n for s, n in decimation.items() if n > 1}
+        self._count: dict[str, int] = {}
+        self._seq = {s: itertools.count() for s in keys.TELEMETRY_STREAMS}
+        self.decimated: dict[str, int] = {}
+
+    def stamp(self, stream: str, decimate: bool = True) -> Optional[int]:
+        """The seq for the next message of stream, or None if decimation skips it."""
+        if decimate:
+            n = self._every.get(stream)
+            if n is not None:
+                c = self._count.get(stream, 0)
+                self._count[stream] = c + 1
+                if c % n:
+                    self.decimated[stream] = self.decimated.get(stream, 0) + 1
+                    return None
+        return next(self._seq[stream])  # itertools.count: atomic under the GIL
+
+
+def _stream_of(msg: Any) -> str:
+    if not isinstance(msg, m.Message):
+        raise TypeError(f"publish() takes a protocol.messages telemetry message, got {type(msg).__name__}")
+    stream = type(msg).stream
+    if stream is None:
+        raise TypeError(f"{type(msg).__name__} is not a telemetry stream message")
+    return stream
+
+
+def encode_with_seq(msg: m.Message, seq: int) -> bytes:
+    """msg's wire bytes with seq replaced (field order kept, msg itself untouched)."""
+    d = msg.to_dict()
+    d["seq"] = seq
+    try:
+        return _ENC.encode(d).encode("ascii")
+    except (TypeError, ValueError) as e:
+        raise m.MessageError(f"{msg.schema_name}: cannot encode as JSON: {e}") from None
+
+
+# --- Zenoh config -----------------------------------------------------------
+
+def zenoh_config(cfg: LinkConfig):
+    """zenoh.Config from the file (if any) plus endpoint/mode overrides, scouting and gossip off."""
+    import zenoh
+
+    try:
+        zc = zenoh.Config.from_file(cfg.config_file) if cfg.config_file else zenoh.Config()
+    except Exception as e:  # ZError, OSError
+        raise LinkError(f"cannot load Zenoh config {cfg.config_file}: {e}") from None
+    try:
+        if not cfg.config_file or cfg.mode != "peer":
+            zc.insert_json5("mode", json.dumps(cfg.mode))
+        # Without a file, no endpoint is implicit: a peer's default listener is
+        # tcp/[::]:0 on every interface, which the tests and the design rule out.
+        if cfg.listen or not cfg.config_file:
+            zc.insert_json5("listen/endpoints", json.dumps(list(cfg.listen)))
+        if cfg.connect or not cfg.config_file:
+            zc.insert_json5("connect/endpoints", json.dumps(list(cfg.connect)))
+        zc.insert_json5("scouting/multicast/enabled", "false")
+        zc.insert_json5("scouting/gossip/enabled", "false")
+    except Exception as e:
+        raise LinkError(f"bad Zenoh endpoint or mode: {e}") from None
+    return zc
+
+
+# --- the Zenoh link ---------------------------------------------------------
+
+_STOP = object()
+
+
+class AgentLink:
+    """Zenoh telemetry publisher and command server for one vehicle."""
+
+    def __init__(self, cfg: LinkConfig = LinkConfig(), clock_ns: Callable[[], int] = time.monotonic_ns):
+        import zenoh
+
+        self.cfg = cfg.validated()
+        self.vid = cfg.vehicle_id
+        self._clock = clock_ns
+        self._stamper = _Stamper(cfg.decimation)
+        self._q: "queue.SimpleQueue[Any]" = queue.SimpleQueue()
+        self._cap = cfg.queue_size
+        self._closed = False
+        self.published: dict[str, int] = {s: 0 for s in keys.TELEMETRY_STREAMS}
+        self.dropped: dict[str, int] = {s: 0 for s in keys.TELEMETRY_STREAMS}
+        self.send_errors = 0
+        self.encode_errors = 0
+        self.reply_errors = 0
+        self.queue_high_water = 0
+        self.last_error = ""
+        self.desk = CommandDesk(self.vid, clock_ns, cfg.reply_timeout_s, cfg.inbox_size,
+                                publish_reply=self._publish_reply, reject=self._send_rejection)
+        try:
+            self._session = zenoh.open(zenoh_config(cfg))
+        except LinkError:
+            raise
+        except Exception as e:
+            raise LinkError(f"cannot open Zenoh session (listen={list(cfg.listen)}, connect={list(cfg.connect)}): {e}") from None
+        self._decl: list[Any] = []
+        try:
+            self._pubs = {s: self._session.declare_publisher(keys.telemetry_key(self.vid, s))
+                          for s in keys.TELEMETRY_STREAMS}
+            self._decl += list(self._pubs.values())
+            for verb in COMMAND_VERBS:
+                key = keys.cmd_key(self.vid, verb)
+                self._decl.append(self._session.declare_queryable(key, self._query_callback(verb, key)))
+            self._decl.append(self._session.declare_subscriber(keys.heartbeat_key(self.vid), self._on_heartbeat))
+            self._token = self._session.liveliness().declare_token(keys.alive_key(self.vid, "agent"))
+        except Exception as e:
+            self._session.close()
+            raise LinkError(f"cannot declare Zenoh entities for {self.vid}: {e}") from None
+        self._thread = threading.Thread(target=self._run, name=f"agent-link-{self.vid}", daemon=True)
+        self._thread.start()
+
+    @property
+    def session(self) -> Any:
+        """The Zenoh session (e.g. to watch drift/<vid>/alive/ground-station); do not close it."""
+        return self._session
+
+    # the loop's API
+
+    def publish(self, msg: m.Message) -> None:
+        """Queue msg for publishing; never blocks. Drops (and counts) when the queue is full."""
+        stream = _stream_of(msg)
+        seq = self._stamper.stamp(stream)
+        if seq is None:
+            return
+        depth = self._q.qsize()
+        if self._closed or depth >= self._cap:
+            self.dropped[stream] += 1
+            return
+        if depth >= self.queue_high_water:
+            self.queue_high_water = depth + 1
+        self._q.put((stream, msg, seq, None))
+
+    def poll_commands(self) -> list[PendingCommand]:
+        """Commands and heartbeats received since the last call (answer each command with reply())."""
+        return self.desk.poll()
+
+    def stats(self) -> dict:
+        out = {
+            "published": dict(self.published),
+            "published_total": sum(self.published.values()),
+            "dropped": dict(self.dropped),
+            "dropped_total": sum(self.dropped.values()),
+            "decimated": dict(self._stamper.decimated),
+            "send_errors": self.send_errors,
+            "encode_errors": self.encode_errors,
+            "reply_errors": self.reply_errors,
+            "queue_depth": self._q.qsize(),
+            "queue_high_water": self.queue_high_water,
+            "queue_size": self._cap,
+            "last_error": self.last_error,
+        }
+        out.update(self.desk.stats())
+        return out
+
+    def close(self, timeout_s: float = 2.0) -> None:
+        """Refuse pending commands, flush what is queued (bounded), undeclare, close the session."""
+        if self._closed:
+            return
+        self.desk.close("link closing")
+        self._closed = True
+        self._q.put(_STOP)
+        self._thread.join(timeout=timeout_s)
+        try:
+            self._token.undeclare()
+        except Exception:
+            pass
+        for d in reversed(self._decl):
+            try:
+                d.undeclare()
+            except Exception:
+                pass
+        try:
+            self._session.close()
+        except Exception:
+            pass
+
+    def __enter__(self) -> "AgentLink":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+    # Zenoh callbacks (run on zenoh-python's callback threads: must return fast)
+
+    def _query_callback(self, verb: str, key: str) -> Callable[[Any], None]:
+        def on_query(query: Any) -> None:
+            try:
+                payload = query.payload
+                data = payload.to_bytes() if payload is not None else None
+            except Exception:
+                data = None
+
+            def respond(reply: m.CommandReply, _q=query, _key=key) -> None:
+                self._q.put((None, reply, None, (_q, _key)))
+
+            self.desk.on_query(verb, data, respond)
+
+        return on_query
+
+    def _on_heartbeat(self, sample: Any) -> None:
+        try:
+            data = sample.payload.to_bytes()
+        except Exception:
+            data = None
+        self.desk.on_heartbeat(data)
+
+    # replies
+
+    def _publish_reply(self, reply: m.CommandReply, respond: Optional[Callable[[m.CommandReply], None]]) -> None:
+        """An answer from the loop (or a timeout): stamp, publish on cmd_reply, answer the query."""
+        seq = self._stamper.stamp("cmd_reply", decimate=False)
+        reply = dataclasses.replace(reply, seq=seq)
+        if not self._closed:
+            self._q.put(("cmd_reply", reply, seq, None))  # replies are never dropped for queue depth
+        else:
+            self.dropped["cmd_reply"] += 1
+        if respond is not None:
+            respond(reply)
+
+    def _send_rejection(self, reply: m.CommandReply, respond: Callable[[m.CommandReply], None]) -> None:
+        respond(reply)
+
+    # publisher thread
+
+    def _run(self) -> None:
+        get = self._q.get
+        stopping_deadline = None
+        while True:
+            try:
+                item = get(timeout=0.05)
+            except queue.Empty:
+                item = None
+            if item is _STOP:
+                stopping_deadline = time.monotonic() + 0.5
+                if self._q.empty():
+                    break
+                continue
+            if item is not None:
+                self._handle(item)
+            self.desk.expire()
+            if stopping_deadline is not None and (self._q.empty() or time.monotonic() > stopping_deadline):
+                break
+
+    def _handle(self, item: tuple) -> None:
+        stream, msg, seq, query = item
+        if query is not None:
+            q, key = query
+            try:
+                q.reply(key, msg.encode())
+            except Exception as e:
+                self.reply_errors += 1
+                self.last_error = f"reply on {key}: {e}"
+            finally:
+                try:
+                    q.drop()
+                except Exception:
+                    pass
+            return
+        try:
+            payload = encode_with_seq(msg, seq)
+        except m.MessageError as e:
+            self.encode_errors += 1
+            if self.encode_errors <= 5:
+                log.warning("telemetry %s not published: %s", stream, e.reason)
+            self.last_error = e.reason
+            return
+        try:
+            self._put(stream, payload)
+            self.published[stream] += 1
+        except Exception as e:
+            self.send_errors += 1
+            self.last_error = f"put {stream}: {e}"
+
+    def _put(self, stream: str, payload: bytes) -> None:
+        """The one place telemetry meets Zenoh (tests replace it to stall the publisher thread)."""
+        self._pubs[stream].put(payload)
+
+
+# --- the lockstep link -------------------------------------------------------
+
+class LocalLink:
+    """The AgentLink interface without a network, for lockstep scenarios.
+
+    publish() stamps seq and decimates exactly like AgentLink, then calls
+    on_message(key, msg) synchronously (or, without a callback, keeps the
+    last ``keep`` (key, msg) pairs in .messages). submit() injects a
+    Command (or raw bytes, to test garbage) as if it had arrived on
+    drift/<vid>/cmd/<verb>; the answer arrives in the returned Future (and
+    the optional callback) when the loop replies, the desk rejects it, or it
+    times out on the link's clock -- checked whenever the loop polls, or by
+    expire(). A submitted heartbeat's Future resolves to None at once.
+    """
+
+    def __init__(self, cfg: LinkConfig = LinkConfig(), clock_ns: Callable[[], int] = time.monotonic_ns,
+                 on_message: Optional[Callable[[str, m.Message], None]] = None, keep: int = 100_000):
+        self.cfg = cfg.validated()
+        self.vid = cfg.vehicle_id
+        self._clock = clock_ns
+        self._stamper = _Stamper(cfg.decimation)
+        self._on_message = on_message
+        self.messages: deque[tuple[str, m.Message]] = deque(maxlen=keep)
+        self._keys = {s: keys.telemetry_key(self.vid, s) for s in keys.TELEMETRY_STREAMS}
+        self.published: dict[str, int] = {s: 0 for s in keys.TELEMETRY_STREAMS}
+        self.dropped: dict[str, int] = {s: 0 for s in keys.TELEMETRY_STREAMS}
+        self._closed = False
+        self._seq = itertools.count()
+        self.desk = CommandDesk(self.vid, clock_ns, cfg.reply_timeout_s, cfg.inbox_size,
+                                publish_reply=self._publish_reply, reject=lambda reply, respond: respond(reply))
+
+    def publish(self, msg: m.Message) -> None:
+        stream = _stream_of(msg)
+        seq = self._stamper.stamp(stream)
+        if seq is None:
+            return
+        if self._closed:
+            self.dropped[stream] += 1
+            return
+        self._emit(stream, msg if msg.seq == seq else dataclasses.replace(msg, seq=seq))
+
+    def _emit(self, stream: str, msg: m.Message) -> None:
+        self.published[stream] += 1
+        if self._on_message is not None:
+            self._on_message(self._keys[stream], msg)
+        else:
+            self.messages.append((self._keys[stream], msg))
+
+    def _publish_reply(self, reply: m.CommandReply, respond: Optional[Callable[[m.CommandReply], None]]) -> None:
+        reply = dataclasses.replace(reply, seq=self._stamper.stamp("cmd_reply", decimate=False))
+        if not self._closed:
+            self._emit("cmd_reply", reply)
+        if respond is not None:
+            respond(reply)
+
+    def submit(self, cmd: Union[m.Command, bytes, str], verb: Optional[str] = None,
+               callback: Optional[Callable[[Optional[m.CommandReply]], None]] = None) -> "Future[Optional[m.CommandReply]]":
+        """Deliver a command as if from a ground station; verb is the key's verb (default: cmd.verb)."""
+        fut: "Future[Optional[m.CommandReply]]" = Future()
+        if callback is not None:
+            fut.add_done_callback(lambda f: callback(f.result()))
+        if isinstance(cmd, m.Command):
+            payload: Any = cmd.encode()
+            verb = verb or cmd.verb
+        else:
+            payload = cmd.encode("utf-8") if isinstance(cmd, str) else bytes(cmd)
+            if verb is None:
+                raise ValueError("submit(raw payload) needs verb= (the key the payload arrives on)")
+        if verb == keys.HEARTBEAT_VERB:
+            self.desk.on_heartbeat(payload)
+            fut.set_result(None)  # heartbeats are not answered
+        elif verb not in keys.VERBS:
+            fut.set_result(None)  # no queryable on that key: on Zenoh, nobody would answer
+        else:
+            self.desk.on_query(verb, payload, lambda reply: fut.done() or fut.set_result(reply))
+        return fut
+
+    def heartbeat(self, sender: str = "lockstep") -> None:
+        """One ground-station heartbeat, stamped with the link clock."""
+        self.submit(m.Command(t_ns=self._clock(), seq=next(self._seq), verb=keys.HEARTBEAT_VERB, sender=sender))
+
+    def poll_commands(self) -> list[PendingCommand]:
+        return self.desk.poll()
+
+    def expire(self) -> int:
+        return self.desk.expire()
+
+    def stats(self) -> dict:
+        out = {
+            "published": dict(self.published),
+            "published_total": sum(self.published.values()),
+            "dropped": dict(self.dropped),
+            "dropped_total": sum(self.dropped.values()),
+            "decimated": dict(self._stamper.decimated),
+            "send_errors": 0,
+            "encode_errors": 0,
+        }
+        out.update(self.desk.stats())
+        return out
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self.desk.close("link closing")
+        self._closed = True
+
+    def __enter__(self) -> "LocalLink":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+
+__all__ = ["LinkConfig", "LinkError", "PendingCommand", "CommandDesk", "AgentLink", "LocalLink",
+           "COMMAND_VERBS", "TIMEOUT_REASON", "zenoh_config", "encode_with_seq"]
