@@ -2,6 +2,8 @@
 from __future__ import annotations
 
 import argparse
+
+from protocol.cli import OneLineParser
 import sys
 
 
@@ -112,9 +114,9 @@ def _parse_fault(spec: str):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="hil", description="The drift-hil virtual car: a plant model of the paper's "
+    ap = OneLineParser(prog="hil", description="The drift-hil virtual car: a plant model of the paper's "
                                  "steering-free 4WID car, its motor controllers and IMU on a CAN bus.")
-    sub = ap.add_subparsers(dest="cmd", required=True, metavar="COMMAND")
+    sub = ap.add_subparsers(dest="cmd", required=True, metavar="COMMAND", help="what to do (each has its own --help)")
 
     p = sub.add_parser("sim", help="lockstep simulation without CAN (controller + plant), written to MCAP",
                        description="Run a manoeuvre in lockstep (plant 1 kHz, controller 200 Hz) faster than real "

@@ -2,6 +2,8 @@
 from __future__ import annotations
 
 import argparse
+
+from protocol.cli import OneLineParser
 import signal
 import sys
 import threading
@@ -11,7 +13,7 @@ EXIT_CONFIG = 78  # EX_CONFIG: bad configuration, do not restart (deploy/systemd
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(
+    ap = OneLineParser(
         prog="vehicle-agent",
         description="Drive the four motor controllers over CAN, estimate the car's state, run the pulse-hold "
         "drift controller behind the safety supervisor, and publish telemetry / take commands over Zenoh. "
