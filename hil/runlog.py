@@ -52,17 +52,10 @@ class RunLog:
         self.w.write(self.k_pose, "foxglove.PoseInFrame", None, msg.pose_in_frame(t_ns, x[0], x[1], x[2]), t_ns)
 
     def can_frame(self, t_ns: int, aid: int, data: bytes, direction: str, err: bool = False) -> None:
-        """One raw frame on `can/<vid>/frames`.
-
-        Written as pre-encoded JSON: ~3000 frames per simulated second made
-        the generic encoder a quarter of the lockstep run. The bytes are what
-        protocol.messages.CanFrame.encode() produces (tests/test_hil_run.py
-        checks they decode to the same message)."""
+        """One raw frame on `can/<vid>/frames` (pre-encoded: this is the log's hot path)."""
         seq = self.seq(self.k_frames)
-        e = ',"err":true}' if err else "}"
-        payload = (f'{{"t_ns":{t_ns},"seq":{seq},"id":{aid},"dlc":{len(data)},"data":"{data.hex()}",'
-                   f'"dir":"{direction}"{e}').encode()
-        self.w.write(self.k_frames, "drift.CanFrame", None, payload, t_ns, sequence=seq)
+        self.w.write(self.k_frames, "drift.CanFrame", None, msg.can_frame_json(t_ns, seq, aid, data, direction, err),
+                     t_ns, sequence=seq)
 
     def close(self) -> None:
         self.w.close()

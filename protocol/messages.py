@@ -1181,3 +1181,15 @@ __all__ = [
     "FOXGLOVE_LOG_LEVELS", "foxglove_time", "yaw_quaternion", "pose_in_frame", "frame_transform",
     "foxglove_log", "log_from_event", "example_messages", "JSON_SCHEMA_DIALECT", "SCHEMA_ENCODING", "MESSAGE_ENCODING",
 ]
+
+
+def can_frame_json(t_ns: int, seq: int, arbitration_id: int, data: bytes, direction: str, err: bool = False) -> bytes:
+    """The bytes CanFrame(...).encode() gives for a standard data frame, built directly.
+
+    Logging every frame of the bus (~3200/s) through the generic encoder was
+    a quarter of a lockstep run; this is the hot path of the HIL run log and
+    the agent's black box (tests check the two encodings are identical).
+    """
+    e = ',"err":true}' if err else "}"
+    return (f'{{"t_ns":{t_ns},"seq":{seq},"id":{arbitration_id},"dlc":{len(data)},"data":"{data.hex()}",'
+            f'"dir":"{direction}"{e}').encode()

@@ -36,6 +36,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--duration", type=float, default=None, help="exit (axes idle) after this many seconds")
     ap.add_argument("--controller-params", default=None, help="controller parameter file (TOML)")
     ap.add_argument("--safety-limits", default=None, help="safety limits file (TOML)")
+    ap.add_argument("--log", default=None, metavar="PATH.mcap",
+                    help="also record this agent's CAN traffic and telemetry locally (crash-tolerant MCAP)")
     return ap
 
 
@@ -69,10 +71,22 @@ def main(argv: list[str] | None = None) -> int:
         bus.shutdown()
         print(f"vehicle-agent: {e}", file=sys.stderr)
         return EXIT_CONFIG
+    box = None
+    if a.log:
+        from .blackbox import BlackBox, TeeLink
+
+        try:
+            box = BlackBox(a.log, a.vehicle)
+        except OSError as e:
+            link.close()
+            bus.shutdown()
+            print(f"vehicle-agent: cannot write {a.log}: {e}", file=sys.stderr)
+            return EXIT_CONFIG
+        link = TeeLink(link, box)
     try:
         agent = Agent(AgentConfig(vehicle_id=a.vehicle, control_hz=a.control_hz, params=p, estimator=a.estimator,
                                   controller_file=a.controller_params, safety_file=a.safety_limits),
-                      CanIO(bus, driver), link, clock)
+                      CanIO(bus, driver, tap=box.frame if box else None), link, clock)
     except (ValueError, OSError) as e:
         link.close()
         bus.shutdown()
@@ -93,6 +107,8 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         link.close()
         bus.shutdown()
+        if box:
+            box.close()
     print(f"vehicle-agent {a.vehicle}: stopped, axes idle", file=sys.stderr)
     return 0
 
