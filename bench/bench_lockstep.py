@@ -39,15 +39,26 @@ def _run(hold, estimator, bus="lockstep", timers=None):
     return r.clock.now()
 
 
+def _plant_only(seconds):
+    from hil.plant import Plant
+
+    p = Plant()
+    p.x[3] = 2.0
+    n = int(seconds * 1000)
+    for _ in range(n):
+        p.step((0.1, 0.4, 0.0, 0.3), 1e-3)
+    return seconds
+
+
 def _wrap(obj, name, label, timers):
     f = getattr(obj, name)
 
     def w(*a, **k):
-        t0 = time.perf_counter()
+        t0 = time.process_time()  # CPU time: on a shared host wall time is mostly other processes
         try:
             return f(*a, **k)
         finally:
-            timers[label] += time.perf_counter() - t0
+            timers[label] += time.process_time() - t0
 
     setattr(obj, name, w)
 
@@ -92,7 +103,8 @@ def main(argv=None) -> int:
     rows = [("sim (no CAN)", lambda: _sim(a.hold)),
             ("run over CAN, no estimator", lambda: _run(a.hold, "none")),
             ("run over CAN, UKF", lambda: _run(a.hold, "ukf")),
-            ("run over CAN, UKF, python-can virtual bus", lambda: _run(a.hold, "ukf", "virtual"))]
+            ("run over CAN, UKF, python-can virtual bus", lambda: _run(a.hold, "ukf", "virtual")),
+            ("plant alone (RK4 at 1 kHz)", lambda: _plant_only(a.hold + 7.0))]
     print(f"{'configuration':<44}{'x real time (CPU)':>20}{'min':>8}{'max':>8}")
     for name, fn in rows:
         med, lo, hi = measure(fn, a.repeats)
