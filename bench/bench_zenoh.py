@@ -16,7 +16,11 @@ noisy 2-core VM):
    for a few seconds; this process records it with the real Recorder and
    McapLogWriter (no Rerun). A rate counts as sustained when nothing is lost
    (no seq gap, no drop in the receive queue) and the backlog is gone within
-   0.5 s of the publisher stopping. The rate steps up until that fails.
+   0.5 s of the publisher stopping. The rate steps up until that fails. Run
+   twice: with the publisher on CongestionControl.BLOCK (a CPU-starved sender
+   slows down rather than dropping, so a loss is the recorder's), and on
+   DROP as the agent publishes (Zenoh then drops in the sender when its two
+   tx batches stay full for 1 ms, which a loaded 2-core VM provokes).
 3. publish cost: AgentLink.publish() per call, 6 messages every 5 ms (the
    agent's load), with the publisher thread running and a subscriber
    connected: median and p99 in microseconds.
@@ -273,9 +277,9 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=3.0, help="length of each latency / throughput run")
     ap.add_argument("--rates", default="10000,20000,30000,40000,50000,60000",
                     help="throughput rates to try, msg/s, ascending")
-    ap.add_argument("--congestion", choices=("drop", "block"), default="drop",
-                    help="throughput publisher's congestion control (drop: as the agent; block: a congested "
-                         "link slows the publisher instead of losing messages, so loss is the recorder's)")
+    ap.add_argument("--congestion", choices=("block", "drop", "both"), default="both",
+                    help="throughput publisher's congestion control (block: a starved sender slows down instead "
+                         "of dropping, so any loss is the recorder's; drop: as the agent publishes)")
     ap.add_argument("--skip", default="", help="comma list of sections to skip: latency,throughput,publish")
     a = ap.parse_args()
     skip = set(filter(None, a.skip.split(",")))
@@ -299,21 +303,25 @@ def main() -> None:
 
     if "throughput" not in skip:
         rates = [float(r) for r in a.rates.split(",")]
-        best_per_repeat = []
-        for i in range(a.repeats):
-            best = 0.0
-            for r in rates:
-                res = throughput_once(r, a.seconds, a.congestion)
-                print(f"  throughput run {i + 1} @ {r:.0f}/s: achieved {res['achieved']:.0f}/s, "
-                      f"received {res['received']}/{res['sent']}, lost {res['lost']}, gs-dropped "
-                      f"{res['gs_dropped']}, drain {res['drain_s']:.2f} s -> {'OK' if res['ok'] else 'FAIL'}")
-                if not res["ok"]:
-                    break
-                best = res["achieved"]
-            best_per_repeat.append(best)
-        rows.append(("recorder sustained rate, zero loss (median of best per repeat)",
-                     f"{statistics.median(best_per_repeat):.0f} msg/s  (per repeat: "
-                     + ", ".join(f"{b:.0f}" for b in best_per_repeat) + ")"))
+        policies = ("block", "drop") if a.congestion == "both" else (a.congestion,)
+        for policy in policies:
+            best_per_repeat = []
+            for i in range(a.repeats):
+                best = 0.0
+                for r in rates:
+                    res = throughput_once(r, a.seconds, policy)
+                    print(f"  throughput [{policy}] run {i + 1} @ {r:.0f}/s: achieved {res['achieved']:.0f}/s, "
+                          f"received {res['received']}/{res['sent']}, lost {res['lost']}, gs-dropped "
+                          f"{res['gs_dropped']}, drain {res['drain_s']:.2f} s -> {'OK' if res['ok'] else 'FAIL'}")
+                    if not res["ok"]:
+                        break
+                    best = res["achieved"]
+                best_per_repeat.append(best)
+            what = ("publisher BLOCK: any loss is the recorder's" if policy == "block"
+                    else "publisher DROP, as the agent: sender-side drops count too")
+            rows.append((f"recorder sustained rate, zero loss ({what})",
+                         f"{statistics.median(best_per_repeat):.0f} msg/s  (best per repeat: "
+                         + ", ".join(f"{b:.0f}" for b in best_per_repeat) + ")"))
 
     if "publish" not in skip:
         med, p99 = [], []
