@@ -99,7 +99,7 @@ def cmd_demo(a) -> int:
     from .demo import run_demo
 
     try:
-        r = run_demo(a.manoeuvre, a.duration, a.out, a.headless, a.seed, a.imu)
+        r = run_demo(a.manoeuvre, a.duration, a.out, a.headless, a.seed, a.imu, hold_s=a.hold)
     except (RuntimeError, OSError, ValueError) as e:
         print(f"hil demo: {e}", file=sys.stderr)
         return 1
@@ -166,6 +166,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--headless", action="store_true", help="save a .rrd instead of spawning the Rerun viewer")
     p.add_argument("--seed", type=int, default=0, help="sensor noise seed")
     p.add_argument("--imu", choices=["ideal", "default", "realistic"], default="default", help="IMU model")
+    p.add_argument("--hold", type=float, default=None, help="hold phase length [s] (default: the parameter file's)")
     p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser("plant", help="only the virtual car (plant + ODrive and IMU emulators), in real time",

@@ -2,7 +2,8 @@
 
 One process runs the virtual car (plant + ODrive and IMU emulators) and the
 vehicle agent on a python-can `virtual` bus -- the agent still talks only CAN
-to the plant -- with the agent's Zenoh endpoint on loopback. A separate
+to the plant; the car is integrated up to the real-time clock just before
+each control period -- with the agent's Zenoh endpoint on loopback. A separate
 `ground-station` process records MCAP and streams to Rerun; the demo then
 commands arm and a manoeuvre over Zenoh (`ground-station cmd`), waits for it
 to finish, disarms, stops everything cleanly and prints the metrics table.
@@ -32,14 +33,14 @@ def _gs(*args: str) -> list[str]:
 
 def run_demo(manoeuvre: str = "figure-eight", duration: float = 40.0, out: Optional[str] = None,
              headless: bool = True, seed: int = 0, imu: str = "default", vehicle: str = "car0",
-             log=print) -> dict:
+             log=print, hold_s: Optional[float] = None) -> dict:
     from vehicle_agent.can_io import CanIO, open_bus
     from vehicle_agent.clock import MonotonicClock
     from vehicle_agent.loop import Agent, AgentConfig
     from vehicle_agent.odrive_driver import ODriveDriver
     from vehicle_agent.telemetry import AgentLink, LinkConfig
 
-    from .plant_rt import run_plant
+    from .plant_rt import PlantSession
     from .report import report
 
     run_dir = Path(out or Path("runs") / time.strftime("demo-%Y%m%d-%H%M%S"))
@@ -52,14 +53,23 @@ def run_demo(manoeuvre: str = "figure-eight", duration: float = 40.0, out: Optio
     stop = threading.Event()
     clock = MonotonicClock()
     log(f"hil demo: {manoeuvre} on the virtual car; agent Zenoh endpoint {ep}; logs in {run_dir}/")
-    plant = threading.Thread(target=run_plant, name="plant", daemon=True,
-                             kwargs=dict(channel=chan, vehicle_id=vehicle, seed=seed, imu=imu,
-                                         zenoh_listen=(ep_truth,), stop_event=stop))
+    # The car is advanced by the agent's own thread just before each control period: two Python
+    # threads on a loaded host starve each other for 100 ms at a time (the agent then rightly
+    # faults on stale heartbeats), while one thread keeps the car exactly on the real-time clock.
+    plant = PlantSession(chan, vehicle, seed, imu, zenoh_listen=(ep_truth,), clock=clock)
     link = AgentLink(LinkConfig(vehicle_id=vehicle, listen=(ep,)), clock_ns=lambda: int(clock.now() * 1e9))
-    agent = Agent(AgentConfig(vehicle_id=vehicle), CanIO(open_bus(chan), ODriveDriver()), link, clock)
+    over = (("hold_s", hold_s),) if hold_s else ()
+    agent = Agent(AgentConfig(vehicle_id=vehicle, plan_overrides=over), CanIO(open_bus(chan), ODriveDriver()), link,
+                  clock)
+    agent_step = agent.step
+
+    def step():
+        plant.rt.catch_up(clock.now())
+        return agent_step()
+
+    agent.step = step
     agent_thread = threading.Thread(target=agent.run_realtime, args=(stop.is_set,), name="agent", daemon=True)
     agent_thread.start()
-    plant.start()
     rerun = f"save:{rrd_path}" if headless else "spawn"
     gs = subprocess.Popen(_gs("--connect", ep, "--connect", ep_truth, "--vehicle", vehicle, "--record", str(mcap_path), "--rerun", rerun,
                               "--duration", str(duration + 15)), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
@@ -100,7 +110,7 @@ def run_demo(manoeuvre: str = "figure-eight", duration: float = 40.0, out: Optio
             gs_out, _ = gs.communicate()
         stop.set()
         agent_thread.join(timeout=5)
-        plant.join(timeout=5)
+        plant.close()
         agent.io.close()
         link.close()
         result["gs_output"] = gs_out

@@ -61,58 +61,72 @@ class RealtimeCar:
         self.car.t = clock.now()
         self.t0 = self.car.t
 
+    def catch_up(self, now: float) -> None:
+        """Integrate in fixed steps up to `now` (one call may do many steps)."""
+        car, dt = self.car, self.car.dt
+        lag = now - car.t
+        self.max_lag_s = max(self.max_lag_s, lag)
+        if lag > 0.5:  # the host stalled: do not try to integrate half a second in a burst
+            car.t = now - dt
+        while car.t + dt <= now:
+            if self.on_truth and self.steps % self.truth_every == 0:
+                self.on_truth(int(round(car.t * 1e9)), list(car.plant.x), list(car.tau_cmd))
+            car.step()
+            self.steps += 1
+
     def run(self, should_stop: Callable[[], bool]) -> None:
-        car, clock = self.car, self.clock
-        dt = car.dt
         while not should_stop():
-            now = clock.now()
-            lag = now - car.t
-            self.max_lag_s = max(self.max_lag_s, lag)
-            if lag > 0.5:  # the host stalled: do not try to integrate half a second in a burst
-                car.t = now - dt
-            while car.t + dt <= now:
-                if self.on_truth and self.steps % self.truth_every == 0:
-                    self.on_truth(int(round(car.t * 1e9)), list(car.plant.x), list(car.tau_cmd))
-                car.step()
-                self.steps += 1
-            clock.sleep_until(car.t + dt)
+            self.catch_up(self.clock.now())
+            self.clock.sleep_until(self.car.t + self.car.dt)
+
+
+class PlantSession:
+    """A RealtimeCar with its bus, truth log and truth publisher; close() releases them."""
+
+    def __init__(self, channel: str, vehicle_id: str = "car0", seed: int = 0, imu: str = "default",
+                 time_scale: float = 1.0, out: Optional[str] = None, zenoh_connect: tuple = (),
+                 zenoh_listen: tuple = (), plant_params=None, clock: Optional[MonotonicClock] = None):
+        from vehicle_agent.can_io import open_bus
+        from vehicle_agent.params import SIM
+
+        from .imu_emu import ImuEmuConfig
+
+        self.bus = open_bus(channel)
+        self.clock = clock or MonotonicClock(time_scale)
+        car = VirtualCar(CarConfig(params=plant_params or SIM, seed=seed, imu=ImuEmuConfig.mode(imu)), self.bus,
+                         t0=self.clock.now())
+        self.log = RunLog(out, vehicle_id, metadata={"runner": "hil plant (real time)", "channel": channel}) \
+            if out else None
+        self.pub = TruthPublisher(vehicle_id, list(zenoh_connect), list(zenoh_listen)) \
+            if (zenoh_connect or zenoh_listen) else None
+        self._seq = 0
+        self.rt = RealtimeCar(car, self.clock, on_truth=self._on_truth)
+
+    def _on_truth(self, t_ns, x, tau_cmd):
+        if self.log:
+            self.log.truth(t_ns, x, tau_cmd)
+        if self.pub:
+            self.pub.put(msg.HilTruth(t_ns=t_ns, seq=self._seq, X=x[0], Y=x[1], psi=x[2], u=x[3], v=x[4], r=x[5],
+                                      beta=math.atan2(x[4], x[3]), tau=x[6:10], tau_cmd=tau_cmd))
+            self._seq += 1
+
+    def close(self) -> None:
+        if self.log:
+            self.log.close()
+        if self.pub:
+            self.pub.close()
+        self.bus.shutdown()
 
 
 def run_plant(channel: str, vehicle_id: str = "car0", seed: int = 0, imu: str = "default",
               time_scale: float = 1.0, duration: Optional[float] = None, out: Optional[str] = None,
               zenoh_connect: tuple = (), zenoh_listen: tuple = (), plant_params=None,
               stop_event: Optional[threading.Event] = None) -> RealtimeCar:
-    from vehicle_agent.can_io import open_bus
-    from vehicle_agent.params import SIM
-
-    from .imu_emu import ImuEmuConfig
-
-    bus = open_bus(channel)
-    clock = MonotonicClock(time_scale)
-    car = VirtualCar(CarConfig(params=plant_params or SIM, seed=seed, imu=ImuEmuConfig.mode(imu)), bus,
-                     t0=clock.now())
-    log = RunLog(out, vehicle_id, metadata={"runner": "hil plant (real time)", "channel": channel}) if out else None
-    pub = TruthPublisher(vehicle_id, list(zenoh_connect), list(zenoh_listen)) if (zenoh_connect or zenoh_listen) \
-        else None
-    seq = [0]
-
-    def on_truth(t_ns, x, tau_cmd):
-        if log:
-            log.truth(t_ns, x, tau_cmd)
-        if pub:
-            pub.put(msg.HilTruth(t_ns=t_ns, seq=seq[0], X=x[0], Y=x[1], psi=x[2], u=x[3], v=x[4], r=x[5],
-                                 beta=math.atan2(x[4], x[3]), tau=x[6:10], tau_cmd=tau_cmd))
-            seq[0] += 1
-
-    rt = RealtimeCar(car, clock, on_truth=on_truth)
-    t_end = None if duration is None else clock.now() + duration
+    ps = PlantSession(channel, vehicle_id, seed, imu, time_scale, out, zenoh_connect, zenoh_listen, plant_params)
+    t_end = None if duration is None else ps.clock.now() + duration
     stop = stop_event or threading.Event()
     try:
-        rt.run(lambda: stop.is_set() or (t_end is not None and clock.now() >= t_end))
+        ps.rt.run(lambda: stop.is_set() or (t_end is not None and ps.clock.now() >= t_end))
     finally:
-        if log:
-            log.close()
-        if pub:
-            pub.close()
-        bus.shutdown()
-    return rt
+        ps.close()
+    return ps.rt

@@ -1,0 +1,59 @@
+"""Issue 5's integration: agent and ground station in separate processes over loopback Zenoh.
+
+`hil demo` runs the virtual car and the agent (CAN between them) in one
+process and a `ground-station` process that records; the demo commands the
+manoeuvre over Zenoh. The recorded MCAP is checked as a user would.
+"""
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from hil import metrics
+from protocol import keys
+from protocol.mcap_log import read_messages, summarize
+
+NOMINAL = {"state": 200, "torque_cmd": 200, "feedback": 200}
+
+
+@pytest.fixture(scope="module")
+def demo_run(tmp_path_factory):
+    d = tmp_path_factory.mktemp("demo")
+    r = subprocess.run([sys.executable, "-m", "hil.cli", "demo", "--manoeuvre", "circle", "--hold", "5",
+                        "--headless", "--out", str(d)], capture_output=True, text=True, timeout=240)
+    assert r.returncode == 0, r.stdout + r.stderr
+    return d, r.stdout + r.stderr
+
+
+@pytest.mark.slow
+def test_demo_log_has_every_stream_with_schema_and_no_gaps(demo_run):
+    d, out = demo_run
+    path = str(d / "run.mcap")
+    s = summarize(path)
+    assert s.finished and s.truncation is None
+    for stream in ("state", "torque_cmd", "feedback", "safety", "can_stats", "event", "cmd_reply"):
+        t = s.topics[keys.telemetry_key("car0", stream)]
+        assert t.count > 0 and t.schema_name.startswith("drift."), stream
+    assert s.topics["hil/car0/truth"].count > 1000
+    assert any(t.schema_name.startswith("foxglove.") for t in s.topics.values())
+    for stream in NOMINAL:
+        msgs = [dd for _, _, _, dd in read_messages(path, topics=[keys.telemetry_key("car0", stream)])]
+        seq = np.array([m["seq"] for m in msgs])
+        t_ns = np.array([m["t_ns"] for m in msgs])
+        assert np.all(np.diff(seq) == 1), f"{stream}: seq gaps"
+        assert np.all(np.diff(t_ns) > 0), f"{stream}: timestamps not monotonic"
+    phases = {m["phase"] for _, _, _, m in read_messages(path, topics=[keys.telemetry_key("car0", "state")])}
+    assert {"accelerate", "pulse", "hold", "stop"} <= phases
+    assert (d / "run.rrd").stat().st_size > 10_000
+
+
+@pytest.mark.slow
+def test_demo_drifts_as_the_paper_says(demo_run):
+    d, out = demo_run
+    from hil.report import report
+
+    _, tab = report(str(d / "run.mcap"))
+    assert metrics.meets_paper(tab, "circle") == []
+    assert tab["beta_est_rmse_deg"] < 1.0
+    assert "yaw rate [rad/s]" in out  # the metrics table is printed
