@@ -138,7 +138,7 @@ def build_parser() -> argparse.ArgumentParser:
                      help="receive queue bound; beyond it messages are dropped and counted (default 200000)")
     rec.add_argument("--status", metavar="S", type=_nonneg_float, default=0.0,
                      help="print a status line every S seconds (default 0: only link changes and the summary)")
-    sub = p.add_subparsers(dest="command", metavar="{cmd,report}",
+    sub = p.add_subparsers(dest="command", metavar="{cmd,report}", help="cmd: send a command; report: score a log",
                            description="without a subcommand, ground-station records")
     c = sub.add_parser("cmd", help="send one command and print the reply", epilog=EXIT_CODES,
                        formatter_class=argparse.RawDescriptionHelpFormatter,

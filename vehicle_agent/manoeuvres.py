@@ -60,6 +60,15 @@ def controller_params(cfg: dict | None = None, p: VehicleParams = SIM) -> Contro
 
 @lru_cache(maxsize=64)
 def _tau_star(u: float, beta: float, r: float, p: VehicleParams):
+    """tau* from the shipped equilibrium map when it covers the point, else solved (at start-up only)."""
+    from . import eqmap
+
+    try:
+        m = eqmap.load_default(p)
+        if abs(abs(r) - m.r) < 1e-9:
+            return tuple(float(x) for x in m.tau(u, beta, 1 if r > 0 else -1))
+    except (eqmap.MapError, OSError, ValueError):
+        pass
     return equilibrium.solve(u, beta, r, p).tau
 
 
