@@ -27,10 +27,32 @@ def _run(tmp_path, scenario="circle", seed=1, name="run.mcap", **kw):
 @pytest.mark.parametrize("scenario", ["circle", "figure-eight"])
 @pytest.mark.parametrize("seed", [0, 1])
 def test_run_over_can_meets_paper(tmp_path, scenario, seed):
-    out = _run(tmp_path, scenario, seed, estimator="none")
+    """The whole agent (UKF included, as shipped) over CAN meets the paper's table."""
+    out = _run(tmp_path, scenario, seed)
     _, tab = report(str(out))
     assert metrics.meets_paper(tab, scenario) == []
     assert tab["beta_max_deg"] < 3.0
+    assert tab["beta_est_rmse_deg"] < 1.0
+
+
+@pytest.mark.slow
+def test_realistic_imu_ukf_beats_the_paper_integrator(tmp_path):
+    """Issue 4: UKF beta RMSE < 1 deg over the whole figure-eight, the integrator visibly worse (> 5 deg)."""
+    out = _run(tmp_path, "figure-eight", 1, imu="realistic")
+    _, tab = report(str(out))
+    assert tab["beta_est_rmse_deg"] < 1.0
+    assert tab["beta_int_rmse_deg"] > 5.0
+    assert metrics.meets_paper(tab, "figure-eight") == []
+
+
+@pytest.mark.slow
+def test_ukf_under_plant_mismatch(tmp_path):
+    """Issue 4: with the truth plant at mu 0.72 and C_alpha 37 (-15 %, -20 %) the UKF stays < 2.5 deg."""
+    from vehicle_agent.params import SIM
+    out = _run(tmp_path, "figure-eight", 1, imu="realistic", plant_params=SIM.with_(mu=0.72, C_alpha=37.0))
+    _, tab = report(str(out))
+    assert tab["beta_est_rmse_deg"] < 2.5
+    assert tab["beta_est_hold_rmse_deg"] < 2.5
 
 
 @pytest.fixture(scope="module")
