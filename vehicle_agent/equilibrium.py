@@ -37,7 +37,6 @@ from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
-from scipy.optimize import minimize
 
 from .model import tire_forces, utilisation
 from .params import SIM, VehicleParams
@@ -314,6 +313,11 @@ class _Point:
 
 def _slsqp(pt: _Point, x0) -> tuple[np.ndarray, float, float]:
     """One SLSQP run from x0 with the analytic Jacobian; returns (tau, cost, max |g|)."""
+    # Imported here, not at module level: scipy.optimize is ~1.3 s of import on a PC
+    # and over a minute under emulation (the VM tier), and a running agent takes tau*
+    # from the shipped map, so it never solves and should not pay for the solver.
+    from scipy.optimize import minimize
+
     p = pt.p
     res = minimize(
         lambda t: pt.eval(t)[2], np.clip(np.asarray(x0, float), -p.tau_max, p.tau_max),
