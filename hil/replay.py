@@ -735,7 +735,7 @@ class PlantReplayResult:
             L.append("  no truth in this source: the trajectory cannot be checked; final plant state "
                      + ", ".join(f"{k}={v:.3f}" for k, v in self.final_state.items()))
         if self.feedback_compared:
-            L.append(f"  emulator feedback frames identical to the logged ones: "
+            L.append(f"  received frames reproduced (emulators, and third nodes of replayed faults): "
                      f"{self.feedback_identical}/{self.feedback_compared}"
                      + (f"; encoder velocity rms difference {self.encoder_vel_rms_diff:.3g} turns/s"
                         if self.encoder_vel_rms_diff is not None else ""))
@@ -751,18 +751,29 @@ class PlantReplayResult:
 
 
 class _FaultShim:
-    """What hil.faults.FaultInjector touches on a LockstepRun, for the plant side only."""
+    """The parts of a LockstepRun that hil.faults.FaultInjector touches, for a plant replay.
 
-    def __init__(self, car):
+    Plant-side faults act on the replayed car; bus-side ones (a third node's
+    e-stop or fuzz frames) get a real third member on the replay's channel,
+    so they reach the car at the plant steps they did in the run (the log has
+    them only at the agent's next poll); agent- and link-side ones change
+    nothing here (their effect is in the logged commands and frames)."""
+
+    def __init__(self, car, bus, cc, log: ReplayLog):
+        from types import SimpleNamespace
+
+        from vehicle_agent.odrive_driver import ODriveDriver
+
+        p = _profile(log)
         self.car = car
+        self.agent_bus = bus  # the channel a third member joins
+        self.rc = SimpleNamespace(bus_interface="lockstep", bus_channel=getattr(bus, "_chan", None),
+                                  plant_hz=cc.plant_hz, seed=cc.seed)
+        self.io = SimpleNamespace(driver=ODriveDriver(gear_ratio=p.gear_ratio, wheel_dir=p.wheel_dir,
+                                                      wheel_tau_max=p.tau_max))
         self.heartbeat = True
         self.agent_alive = True
-
-        class _Link:
-            def submit(self, *a, **k):
-                pass
-
-        self.link = _Link()
+        self.link = SimpleNamespace(submit=lambda *a, **k: None)
 
 
 def _parse_faults(meta: dict) -> list:
@@ -834,6 +845,7 @@ def plant_replay(log: ReplayLog, tolerances: Optional[dict] = None, seed: Option
     car_bus = can.Bus(interface="lockstep", channel=chan, receive_own_messages=False)
     feeder = can.Bus(interface="lockstep", channel=chan, receive_own_messages=False)
     t0 = times[0] / 1e9
+    inj = None
     try:
         car = VirtualCar(cc, car_bus, t0=t0)
         if log.truth:
@@ -844,13 +856,9 @@ def plant_replay(log: ReplayLog, tolerances: Optional[dict] = None, seed: Option
             car.plant.x = x0
             car.plant.t = t0
         faults = _parse_faults(log.meta)
-        shim = _FaultShim(car)
-        inj = FaultInjector(shim, faults)
-        # frames that reach the car: everything the agent sent, plus commands a third node put on the bus
-        to_car: dict[int, list[LoggedFrame]] = defaultdict(list)
-        for f in log.frames:
-            if f.dir == "tx" or (f.dir == "rx" and not f.err and agent_sent(f.id, f.ext)):
-                to_car[f.t_ns].append(f)
+        inj = FaultInjector(_FaultShim(car, feeder, cc, log), faults)
+        # what reaches the car: the agent's frames (a third node's come from the fault injector, on time)
+        to_car = log.frames_by_step("tx")
         err = {k: (0.0, times[0]) for k in tol}
         produced: list[LoggedFrame] = []
         dt_p = 1.0 / cc.plant_hz
@@ -858,7 +866,7 @@ def plant_replay(log: ReplayLog, tolerances: Optional[dict] = None, seed: Option
             t = _step_time(t_ns, hz)
             try:
                 inj.on_control(t)
-            except (NotImplementedError, AttributeError) as e:
+            except (NotImplementedError, AttributeError, RuntimeError) as e:
                 raise ReplayError(f"a logged fault cannot be replayed on the plant: {e}") from None
             for f in to_car.get(t_ns, ()):
                 feeder.send(can.Message(arbitration_id=f.id, data=f.data, is_extended_id=f.ext,
@@ -876,7 +884,10 @@ def plant_replay(log: ReplayLog, tolerances: Optional[dict] = None, seed: Option
             if i == len(times) - 1:
                 break  # the last logged sample is before the plant's last steps
             for j in range(n_sub):
-                inj.on_plant(t + j * dt_p)
+                try:
+                    inj.on_plant(t + j * dt_p)
+                except (NotImplementedError, AttributeError, RuntimeError) as e:
+                    raise ReplayError(f"a logged fault cannot be replayed on the plant: {e}") from None
                 car.step()
             nxt = times[i + 1]
             while True:
@@ -888,6 +899,8 @@ def plant_replay(log: ReplayLog, tolerances: Optional[dict] = None, seed: Option
         x = car.plant.x
         final = {k: x[j] for j, k in enumerate(STATE_KEYS)}
     finally:
+        if inj is not None and hasattr(inj, "close"):
+            inj.close()
         car_bus.shutdown()
         feeder.shutdown()
     fb = _compare_feedback(log, produced)
@@ -921,7 +934,9 @@ def _compare_feedback(log: ReplayLog, produced: list[LoggedFrame]):
             elif first is None or fa.t_ns < first[0]:
                 first = (fa.t_ns, fa, fb)
             if fb is not None and aid & 0x1F == 0x09 and len(fa.data) == 8 and len(fb.data) == 8:
-                dv.append(struct.unpack("<f", fa.data[4:])[0] - struct.unpack("<f", fb.data[4:])[0])
+                d = struct.unpack("<f", fa.data[4:])[0] - struct.unpack("<f", fb.data[4:])[0]
+                if math.isfinite(d):  # a fuzzing node's frames may carry NaN
+                    dv.append(d)
     rms = math.sqrt(sum(x * x for x in dv) / len(dv)) if dv else None
     return n, same, first, rms
 
