@@ -300,3 +300,16 @@ def test_plant_side_faults_are_replayed_on_the_plant(tmp_path):
     t, logged, replayed = r2.first_feedback_diff
     assert 1.2 < t / 1e9 < 1.25  # the first control period after the axis error
     assert not r2.within_tolerance, r2.format()  # RL keeps its torque for a while: a different trajectory
+
+
+def test_closed_loop_rerun_with_a_changed_gain_shows_the_table_deltas(tmp_path):
+    """The run flown again from its metadata: identical up to the change, then the paper's table moves."""
+    log = golden("circle")
+    opts = R.ReplayOptions(controller_overrides={"circle": {"gains": {"kp_r": 0.8}}})
+    cl = R.closed_loop_rerun(log, opts, out=str(tmp_path / "rerun.mcap"))
+    hold = min(s["t_ns"] for s in log.states if s["phase"] == "hold")
+    # the truth sample after the first differing torque frame (the replay puts that in the hold) is the first to move
+    assert hold < cl.truth_first_diff_ns < hold + 305_000_000
+    assert abs(cl.rerun["beta_rmse_deg"] - cl.logged["beta_rmse_deg"]) > 0.01
+    text = cl.format()
+    assert "sideslip rmse [deg]" in text and "delta" in text
