@@ -89,7 +89,9 @@ def run_demo(manoeuvre: str = "figure-eight", duration: float = 40.0, out: Optio
             log(f"  ground-station cmd {verb}: {(r.stdout or r.stderr).strip()}")
             result["replies"].append((verb, r.returncode))
             if r.returncode != 0:
-                raise RuntimeError(f"{verb} was not accepted")
+                why = (r.stdout or r.stderr).strip().splitlines()[-1:] or ["no reply"]
+                raise RuntimeError(f"{verb} was not accepted ({why[0]}); supervisor {agent.sup.state.value}, "
+                                   f"{agent.sup.fault_reason or ''}")
             time.sleep(0.2)
         t0 = time.monotonic()
         while time.monotonic() - t0 < duration:  # until the manoeuvre is over (back to armed) or the duration

@@ -38,7 +38,7 @@ def test_readme_commands_on_a_fresh_clone(tmp_path):
     subprocess.run(["git", "clone", "-q", str(ROOT), str(clone)], check=True, timeout=120)
     main, tests = _readme_commands()
     r = subprocess.run(main, shell=True, cwd=clone, capture_output=True, text=True, timeout=600)
-    assert r.returncode == 0, (r.stdout + r.stderr)[-3000:]
+    assert r.returncode == 0, r.stdout[-3000:] + "\n--- stderr (tail) ---\n" + r.stderr[-1500:]
     assert "yaw rate [rad/s]" in r.stdout
     runs = list((clone / "runs").glob("demo-*/run.mcap"))
     assert runs and runs[0].stat().st_size > 100_000
