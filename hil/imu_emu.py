@@ -64,6 +64,8 @@ class ImuEmulator:
         # fault injection
         self.stale = False  # stop sending (imu-stale)
         self.garbage = False  # corrupt CRCs and jump counters (imu-garbage)
+        self.n_good = 0  # samples released intact / corrupted (the fault matrix's truth-side timing)
+        self.n_bad = 0
 
     def due(self, t: float) -> bool:
         """True if tick(t) has work: a sample to take or a delayed one to release."""
@@ -88,13 +90,19 @@ class ImuEmulator:
             s = imu_node.ImuSample(self.counter, gyro, acc, flags=flags, t_us=int(t * 1e6) & 0xFFFF)
             self.counter = (self.counter + 1) & 0xFF
             frames = [m.encode() for m in imu_node.sample_frames(s)]
-            if self.garbage:
+            good = not self.garbage
+            if not good:
                 frames = self._corrupt(frames)
             if not self.stale:
-                self._fifo.append((t + c.latency_s, frames))
+                self._fifo.append((t + c.latency_s, frames, good))
         out: list[tuple[int, bytes]] = []
         while self._fifo and self._fifo[0][0] <= t + 1e-9:
-            out.extend(self._fifo.popleft()[1])
+            _, frames, good = self._fifo.popleft()
+            out.extend(frames)
+            if good:
+                self.n_good += 1
+            else:
+                self.n_bad += 1
         return out
 
     def _corrupt(self, frames):

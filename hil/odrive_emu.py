@@ -4,8 +4,9 @@ What is modelled, because the agent's safety depends on it:
 - axis states IDLE / CLOSED_LOOP_CONTROL, controller mode (torque control
   only produces torque in TORQUE_CONTROL), errors latched until Clear_Errors;
 - the axis watchdog: *every* frame addressed to the axis feeds it (as the
-  real firmware does), and when it expires in closed loop the axis disarms
-  with WATCHDOG_TIMER_EXPIRED;
+  real firmware does: polls/RTR and frames it rejects as malformed included),
+  and when it expires in closed loop the axis disarms with
+  WATCHDOG_TIMER_EXPIRED;
 - ODrive's Estop frame: disarm with ESTOP_REQUESTED;
 - cyclic messages: heartbeat at its rate, encoder estimates and torques at
   the feedback rate, bus voltage/current slowly.
@@ -52,6 +53,11 @@ class ODriveEmulator:
         self.heartbeat_on = True  # fault injection: motor-heartbeat-loss
         self.rx_frames = 0
         self.rx_rejected = 0
+        self.rx_remote = 0
+        # what the last heartbeat said, for the fault matrix's truth-side timing (hil.fault_matrix)
+        self.n_hb = 0
+        self.last_hb_error = 0
+        self.last_hb_state = int(od.AxisState.IDLE)
         # Slow cyclic messages start at a node-dependent phase, as independent
         # controllers powered up at different instants would: four heartbeats
         # in the same 5 ms period would be a load spike no real bus sees.
@@ -119,6 +125,15 @@ class ODriveEmulator:
             self.disarm_reason = 0
         self._update_cmd()
 
+    def receive_remote(self, arbitration_id: int, t: float) -> None:
+        """A remote (RTR) frame: a poll addressed to the axis feeds the watchdog like any
+        other frame (DESIGN.md: "polls included"); the answer itself is not modelled."""
+        if arbitration_id >> 5 != self.cfg.node_id or arbitration_id > 0x7FF:
+            return
+        self.last_rx_t = t
+        self.rx_frames += 1
+        self.rx_remote += 1
+
     # ---------------------------------------------------------------- cyclic
     def tick(self, t: float, wheel_tau: float, wheel_omega: float) -> list[tuple[int, bytes]]:
         """Advance to time t (watchdog) and return the cyclic frames due now."""
@@ -143,6 +158,8 @@ class ODriveEmulator:
             self._next["hb"] += 1.0 / c.heartbeat_hz
             if self.heartbeat_on:
                 out.append(can_frames.encode(od.Heartbeat(n, self.axis_error, int(self.axis_state), 0, 1)))
+                self.n_hb += 1
+                self.last_hb_error, self.last_hb_state = self.axis_error, int(self.axis_state)
         if t + 1e-9 >= self._next["bus"]:
             self._next["bus"] += 1.0 / c.bus_hz
             out.append(can_frames.encode(od.GetBusVoltageCurrent(n, c.bus_voltage, abs(self.input_torque) * 2.0)))

@@ -52,6 +52,7 @@ class VirtualCar:
         self.tau_cmd = [0.0] * 4
         self.tap = tap
         self.rx = 0
+        self.rx_remote = 0
         self.tx = 0
         self.tx_dropped = 0
         self.frozen = False  # fault injection hook (unused by default)
@@ -61,7 +62,12 @@ class VirtualCar:
             m = self.bus.recv(timeout=0.0)
             if m is None:
                 return
-            if m.is_error_frame or m.is_remote_frame or m.is_extended_id:
+            if m.is_error_frame or m.is_extended_id:
+                continue
+            if m.is_remote_frame:  # a poll: feeds the addressed axis' watchdog, carries no data
+                self.rx_remote += 1
+                for ax in self.axes:
+                    ax.receive_remote(m.arbitration_id, t)
                 continue
             self.rx += 1
             data = bytes(m.data)
