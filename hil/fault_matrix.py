@@ -492,7 +492,7 @@ def _judge_fuzz(case, run, path, truth, states, stats, row: Row) -> None:
 
 def _hold_s(case: Case, rc: RunConfig, t_fault: float) -> float:
     """The circle's hold so that it ends at case.hold_until (fault rows: after the run is cut)."""
-    m = manoeuvres.load_params_file()[rc.scenario]
+    m = manoeuvres.load_params_file(getattr(rc, "controller_file", None))[rc.scenario]
     hold_start = rc.start_at + float(m["accel_s"]) + float(m["pulse_s"])
     until = case.hold_until if case.hold_until is not None else case.end_s + 1.0
     if hold_start >= t_fault:
