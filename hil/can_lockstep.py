@@ -90,6 +90,8 @@ class RunConfig:
     log_frames: bool = True
     faults: list = field(default_factory=list)  # hil.faults.Fault list
     plan_overrides: dict = field(default_factory=dict)  # e.g. {"hold_s": 4.0}: shorter manoeuvres
+    controller_file: Optional[str] = None  # default: vehicle_agent/controller_params.toml
+    safety_file: Optional[str] = None  # default: vehicle_agent/safety_limits.toml
 
 
 class LockstepRun:
@@ -99,9 +101,24 @@ class LockstepRun:
         chan = rc.bus_channel or f"lockstep-{id(self)}"
         self.agent_bus = can.Bus(interface=rc.bus_interface, channel=chan, receive_own_messages=False)
         self.car_bus = can.Bus(interface=rc.bus_interface, channel=chan, receive_own_messages=False)
+        import hashlib
         import json as _json
 
+        from vehicle_agent import manoeuvres, safety
+
+        def _file_meta(path, default):
+            """(name, sha256): 'default' for the shipped file, so logs do not depend on the checkout's path."""
+            p = path or str(default)
+            try:
+                sha = hashlib.sha256(open(p, "rb").read()).hexdigest()
+            except OSError:
+                sha = ""
+            return (path or "default"), sha
+
+        cfile, csha = _file_meta(rc.controller_file, manoeuvres.DEFAULT_PARAMS_FILE)
+        sfile, ssha = _file_meta(rc.safety_file, safety.DEFAULT_LIMITS_PATH)
         self.log = RunLog(out, rc.vehicle_id, metadata={
+            "controller_file": cfile, "controller_sha256": csha, "safety_file": sfile, "safety_sha256": ssha,
             "scenario": rc.scenario, "seed": rc.seed, "runner": "hil run (lockstep over CAN)", "imu": rc.imu,
             "imu_latency_s": rc.imu_latency_s, "estimator": rc.estimator, "control_hz": rc.control_hz,
             "plant_hz": rc.plant_hz, "profile": rc.params.name, "plan_overrides": _json.dumps(rc.plan_overrides),
@@ -116,7 +133,8 @@ class LockstepRun:
         self.io = CanIO(self.agent_bus, driver, tap=self._tap if (self.log and rc.log_frames) else None)
         self.link = LockstepLink(self._on_publish, self._on_command)
         self.agent = Agent(AgentConfig(vehicle_id=rc.vehicle_id, control_hz=rc.control_hz, params=p,
-                                       estimator=rc.estimator, plan_overrides=tuple(rc.plan_overrides.items())),
+                                       estimator=rc.estimator, plan_overrides=tuple(rc.plan_overrides.items()),
+                                       controller_file=rc.controller_file, safety_file=rc.safety_file),
                            self.io, self.link, self.clock)
         self.progress = progress
         self.states: list[msg.State] = []

@@ -196,6 +196,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--window", type=float, default=1.0, help="settling window excluded after each hold start [s]")
     p.add_argument("--vehicle", default=None, help="vehicle id to report (default: the only one in the log)")
     p.set_defaults(func=cmd_report)
+
+    from .replay import add_replay_parser
+
+    add_replay_parser(sub)
     return ap
 
 
