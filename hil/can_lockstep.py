@@ -98,9 +98,6 @@ class LockstepRun:
     def __init__(self, rc: RunConfig, out: Optional[str] = None, progress=None):
         self.rc = rc
         self.clock = SimClock(0.0)
-        chan = rc.bus_channel or f"lockstep-{id(self)}"
-        self.agent_bus = can.Bus(interface=rc.bus_interface, channel=chan, receive_own_messages=False)
-        self.car_bus = can.Bus(interface=rc.bus_interface, channel=chan, receive_own_messages=False)
         import hashlib
         import json as _json
 
@@ -125,6 +122,10 @@ class LockstepRun:
             "faults": " ".join(str(f) for f in rc.faults),
             "plant_mu": (rc.plant_params or rc.params).mu, "plant_C_alpha": (rc.plant_params or rc.params).C_alpha,
         }) if out else None
+        # buses after the log: a log that cannot be opened must not leak two bus members
+        chan = rc.bus_channel or f"lockstep-{id(self)}"
+        self.agent_bus = can.Bus(interface=rc.bus_interface, channel=chan, receive_own_messages=False)
+        self.car_bus = can.Bus(interface=rc.bus_interface, channel=chan, receive_own_messages=False)
         plant_p = rc.plant_params or rc.params
         self.car = VirtualCar(CarConfig(params=plant_p, plant_hz=rc.plant_hz, seed=rc.seed,
                                         imu=ImuEmuConfig.mode(rc.imu, rc.imu_latency_s)), self.car_bus)
@@ -191,6 +192,7 @@ class LockstepRun:
                     self.progress(t, total)
                     next_tick += 5.0
         finally:
+            self.injector.close()
             if self.agent_alive:
                 self.agent.shutdown()
             if self.log:

@@ -149,9 +149,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--estimator", choices=["ukf", "none"], default="ukf", help="agent's sideslip estimator")
     p.add_argument("--bus", choices=["lockstep", "virtual"], default="lockstep",
                    help="python-can interface: lockstep (no threads, fast) or virtual (python-can's)")
-    p.add_argument("--fault", action="append", default=[], metavar="KIND@SECONDS",
-                   help="inject a fault (repeatable): link-loss, imu-stale, imu-garbage, motor-error:<wheel>, "
-                   "motor-heartbeat-loss:<wheel>, can-fuzz, agent-stall, estop-zenoh, estop-can")
+    p.add_argument("--fault", action="append", default=[], metavar="KIND[:WHEEL]@T[+DURATION]",
+                   help="inject a fault at T seconds, for DURATION (default: to the end; repeatable): link-loss, "
+                   "imu-stale, imu-garbage, motor-error:<wheel>, motor-heartbeat-loss:<wheel>, can-fuzz, "
+                   "agent-stall, estop-zenoh, estop-can (project e-stop frame) or estop-can:<wheel> (ODrive "
+                   "Estop to that axis); wheels FL FR RL RR")
     p.add_argument("--quiet", action="store_true", help="no progress and no table")
     p.set_defaults(func=cmd_run)
 
@@ -197,9 +199,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--vehicle", default=None, help="vehicle id to report (default: the only one in the log)")
     p.set_defaults(func=cmd_report)
 
+    from .fault_matrix import add_faults_parser
     from .replay import add_replay_parser
 
     add_replay_parser(sub)
+    add_faults_parser(sub)
     return ap
 
 

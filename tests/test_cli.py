@@ -4,7 +4,7 @@ import sys
 
 import pytest
 
-HIL_SUBS = ["sim", "run", "plant", "demo", "report"]
+HIL_SUBS = ["sim", "run", "plant", "demo", "report", "replay", "faults"]
 
 
 def _run(*args):
