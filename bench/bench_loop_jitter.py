@@ -58,12 +58,9 @@ def _make(link_kind):
 
         ep = f"tcp/127.0.0.1:{_port()}"
         link = ScenarioLink(AgentLink(LinkConfig(listen=(ep,))))
-        zc = zenoh.Config()
-        zc.insert_json5("connect/endpoints", f'["{ep}"]')
-        zc.insert_json5("listen/endpoints", "[]")
-        zc.insert_json5("scouting/multicast/enabled", "false")
-        zc.insert_json5("scouting/gossip/enabled", "false")
-        sess = zenoh.open(zc)
+        from protocol import zenoh_rules
+
+        sess = zenoh.open(zenoh_rules.apply(zenoh.Config(), zenoh_rules.session_overrides(False, connect=[ep])))
         n = [0]
         sub = (sess, sess.declare_subscriber("drift/car0/telemetry/**", lambda s: n.__setitem__(0, n[0] + 1)), n)
         time.sleep(0.5)

@@ -9,6 +9,8 @@ from __future__ import annotations
 import json
 from typing import Optional, Sequence
 
+from protocol import zenoh_rules
+
 
 class ConfigError(Exception):
     """The Zenoh config file or an endpoint/mode flag is unusable (exit status 78)."""
@@ -36,16 +38,7 @@ def build_config(config_file: Optional[str] = None, connect: Sequence[str] = (),
     except Exception as e:
         raise ConfigError(f"cannot load Zenoh config {config_file}: {_short(e)}") from None
     try:
-        if mode is not None:
-            zc.insert_json5("mode", json.dumps(mode))
-        elif not config_file:
-            zc.insert_json5("mode", json.dumps("peer"))
-        if listen or not config_file:
-            zc.insert_json5("listen/endpoints", json.dumps(list(listen)))
-        if connect or not config_file:
-            zc.insert_json5("connect/endpoints", json.dumps(list(connect)))
-        zc.insert_json5("scouting/multicast/enabled", "false")
-        zc.insert_json5("scouting/gossip/enabled", "false")
+        zenoh_rules.apply(zc, zenoh_rules.session_overrides(bool(config_file), mode, listen, connect))
         if connect_timeout_s is not None and json.loads(zc.get_json("mode")) == "client":
             zc.insert_json5("connect/timeout_ms", str(max(1, int(connect_timeout_s * 1000))))
             zc.insert_json5("connect/exit_on_failure", "true")

@@ -11,7 +11,6 @@ agent's telemetry (both processes share the host's monotonic time base).
 """
 from __future__ import annotations
 
-import json
 import math
 import sys
 import threading
@@ -30,12 +29,9 @@ class TruthPublisher:
     def __init__(self, vehicle_id: str, connect: list[str], listen: list[str]):
         import zenoh
 
-        zc = zenoh.Config()
-        zc.insert_json5("mode", json.dumps("peer"))
-        zc.insert_json5("connect/endpoints", json.dumps(list(connect)))
-        zc.insert_json5("listen/endpoints", json.dumps(list(listen)))
-        zc.insert_json5("scouting/multicast/enabled", "false")
-        zc.insert_json5("scouting/gossip/enabled", "false")
+        from protocol import zenoh_rules
+
+        zc = zenoh_rules.apply(zenoh.Config(), zenoh_rules.session_overrides(False, "peer", listen, connect))
         self.session = zenoh.open(zc)
         self.pub = self.session.declare_publisher(keys.hil_truth_key(vehicle_id))
 

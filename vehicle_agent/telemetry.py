@@ -67,7 +67,7 @@ from concurrent.futures import Future
 from dataclasses import dataclass, field
 from typing import Any, Callable, Optional, Union
 
-from protocol import keys
+from protocol import keys, zenoh_rules
 from protocol import messages as m
 
 log = logging.getLogger("vehicle_agent.telemetry")
@@ -415,16 +415,9 @@ def zenoh_config(cfg: LinkConfig):
     except Exception as e:  # ZError, OSError
         raise LinkError(f"cannot load Zenoh config {cfg.config_file}: {e}") from None
     try:
-        if not cfg.config_file or cfg.mode != "peer":
-            zc.insert_json5("mode", json.dumps(cfg.mode))
-        # Without a file, no endpoint is implicit: a peer's default listener is
-        # tcp/[::]:0 on every interface, which the tests and the design rule out.
-        if cfg.listen or not cfg.config_file:
-            zc.insert_json5("listen/endpoints", json.dumps(list(cfg.listen)))
-        if cfg.connect or not cfg.config_file:
-            zc.insert_json5("connect/endpoints", json.dumps(list(cfg.connect)))
-        zc.insert_json5("scouting/multicast/enabled", "false")
-        zc.insert_json5("scouting/gossip/enabled", "false")
+        # the file's mode stands unless a non-default one was asked for
+        mode = cfg.mode if (not cfg.config_file or cfg.mode != "peer") else None
+        zenoh_rules.apply(zc, zenoh_rules.session_overrides(bool(cfg.config_file), mode, cfg.listen, cfg.connect))
     except Exception as e:
         raise LinkError(f"bad Zenoh endpoint or mode: {e}") from None
     return zc

@@ -1,0 +1,41 @@
+"""The project's rules for every Zenoh session, as data (no zenoh import here).
+
+DESIGN.md: explicit endpoints only, multicast scouting and gossip off. Without
+a config file no endpoint is implicit (a peer would otherwise listen on
+tcp/[::]:0, on every interface). The agent, the ground station and the HIL
+all apply these overrides to their zenoh.Config with insert_json5, so the
+rule lives in one place.
+"""
+from __future__ import annotations
+
+import json
+from typing import Optional, Sequence
+
+
+def session_overrides(has_config_file: bool, mode: Optional[str] = None, listen: Sequence[str] = (),
+                      connect: Sequence[str] = ()) -> list[tuple[str, str]]:
+    """(key, json5 value) pairs for zenoh.Config.insert_json5, in order.
+
+    mode: set when given; without a config file it defaults to "peer".
+    listen/connect: override the file's endpoints when non-empty; without a
+    file they are always set (possibly to []).
+    """
+    out: list[tuple[str, str]] = []
+    if mode is not None:
+        out.append(("mode", json.dumps(mode)))
+    elif not has_config_file:
+        out.append(("mode", json.dumps("peer")))
+    if listen or not has_config_file:
+        out.append(("listen/endpoints", json.dumps(list(listen))))
+    if connect or not has_config_file:
+        out.append(("connect/endpoints", json.dumps(list(connect))))
+    out.append(("scouting/multicast/enabled", "false"))
+    out.append(("scouting/gossip/enabled", "false"))
+    return out
+
+
+def apply(zc, overrides: list[tuple[str, str]]):
+    """Apply session_overrides to a zenoh.Config (returned for chaining)."""
+    for k, v in overrides:
+        zc.insert_json5(k, v)
+    return zc
