@@ -385,6 +385,20 @@ class _Stamper:
         return next(self._seq[stream])  # itertools.count: atomic under the GIL
 
 
+def _link_stats(link: Any, **extra: Any) -> dict:
+    """The counters both links report (AgentLink over Zenoh, LocalLink in lockstep)."""
+    out = {
+        "published": dict(link.published),
+        "published_total": sum(link.published.values()),
+        "dropped": dict(link.dropped),
+        "dropped_total": sum(link.dropped.values()),
+        "decimated": dict(link._stamper.decimated),
+        **extra,
+    }
+    out.update(link.desk.stats())
+    return out
+
+
 def _stream_of(msg: Any) -> str:
     if not isinstance(msg, m.Message):
         raise TypeError(f"publish() takes a protocol.messages telemetry message, got {type(msg).__name__}")
@@ -498,22 +512,9 @@ class AgentLink:
         return self.desk.poll()
 
     def stats(self) -> dict:
-        out = {
-            "published": dict(self.published),
-            "published_total": sum(self.published.values()),
-            "dropped": dict(self.dropped),
-            "dropped_total": sum(self.dropped.values()),
-            "decimated": dict(self._stamper.decimated),
-            "send_errors": self.send_errors,
-            "encode_errors": self.encode_errors,
-            "reply_errors": self.reply_errors,
-            "queue_depth": self._q.qsize(),
-            "queue_high_water": self.queue_high_water,
-            "queue_size": self._cap,
-            "last_error": self.last_error,
-        }
-        out.update(self.desk.stats())
-        return out
+        return _link_stats(self, send_errors=self.send_errors, encode_errors=self.encode_errors,
+                           reply_errors=self.reply_errors, queue_depth=self._q.qsize(),
+                           queue_high_water=self.queue_high_water, queue_size=self._cap, last_error=self.last_error)
 
     def close(self, timeout_s: float = 2.0) -> None:
         """Refuse pending commands, flush what is queued (bounded), undeclare, close the session."""
@@ -727,17 +728,7 @@ class LocalLink:
         return self.desk.expire()
 
     def stats(self) -> dict:
-        out = {
-            "published": dict(self.published),
-            "published_total": sum(self.published.values()),
-            "dropped": dict(self.dropped),
-            "dropped_total": sum(self.dropped.values()),
-            "decimated": dict(self._stamper.decimated),
-            "send_errors": 0,
-            "encode_errors": 0,
-        }
-        out.update(self.desk.stats())
-        return out
+        return _link_stats(self, send_errors=0, encode_errors=0)
 
     def close(self) -> None:
         if self._closed:
