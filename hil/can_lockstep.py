@@ -26,47 +26,56 @@ from .runlog import RunLog
 from .virtual_car import CarConfig, VirtualCar
 
 
-class _Pending:
-    def __init__(self, cmd: msg.Command, sink: list):
-        self.cmd = cmd
-        self._sink = sink
-
-    def reply(self, accepted: bool, reason: str) -> None:
-        self._sink.append((self.cmd.verb, accepted, reason))
-
-
 class LockstepLink:
-    """The agent's link in lockstep: commands are queued by the scenario, telemetry goes to the log.
+    """The agent's link in lockstep: the scenario's commands go through the agent's real command desk.
 
-    Every submitted command is also handed to on_command (the run log writes
-    it on drift/<vid>/cmd/<verb>), so a replay can feed the agent the same
-    commands at the same times."""
+    A thin layer over vehicle_agent.telemetry.LocalLink -- the same
+    validation, queueing and reply path a Zenoh query takes -- on the
+    simulated clock, so a missing heartbeat is a real link loss and a bad
+    command is refused exactly as on the car. Telemetry (and the desk's
+    cmd_reply messages) go to on_publish; every submitted command is also
+    handed to on_command (the run log writes it on drift/<vid>/cmd/<verb>),
+    so a replay can feed the agent the same commands at the same times.
+    `replies` collects (verb, accepted, reason) in answer order; `inbox`
+    holds what was submitted since the loop last polled.
+    """
 
     def __init__(self, on_publish: Callable[[msg.Message], None],
-                 on_command: Optional[Callable[[msg.Command], None]] = None):
+                 on_command: Optional[Callable[[msg.Command], None]] = None,
+                 clock_ns: Optional[Callable[[], int]] = None, vehicle_id: str = "car0"):
+        from vehicle_agent.telemetry import LinkConfig, LocalLink
+
         self.on_publish = on_publish
         self.on_command = on_command
+        self._now_ns = clock_ns or (lambda: 0)
+        self.local = LocalLink(LinkConfig(vehicle_id=vehicle_id), clock_ns=self._now_ns,
+                               on_message=lambda key, m: on_publish(m))
         self.inbox: list[msg.Command] = []
         self.replies: list[tuple[str, bool, str]] = []
         self._seq = 0
 
     def submit(self, verb: str, t: float, args: Optional[dict] = None) -> None:
         c = msg.Command(t_ns=int(round(t * 1e9)), seq=self._seq, verb=verb, args=args or {}, sender="hil-scenario")
-        self.inbox.append(c)
         self._seq += 1
+        self.inbox.append(c)
         if self.on_command:
             self.on_command(c)
 
+        def answered(reply, verb=verb):
+            if reply is not None:
+                self.replies.append((verb, reply.accepted, reply.reason))
+
+        self.local.submit(c, callback=answered)
+
     def poll_commands(self):
-        out = [_Pending(c, self.replies) for c in self.inbox]
         self.inbox = []
-        return out
+        return self.local.poll_commands()
 
     def publish(self, m: msg.Message) -> None:
-        self.on_publish(m)
+        self.local.publish(m)
 
     def close(self) -> None:
-        pass
+        self.local.close()
 
 
 @dataclass
@@ -132,7 +141,8 @@ class LockstepRun:
         p = rc.params
         driver = ODriveDriver(gear_ratio=p.gear_ratio, wheel_dir=p.wheel_dir, wheel_tau_max=p.tau_max)
         self.io = CanIO(self.agent_bus, driver, tap=self._tap if (self.log and rc.log_frames) else None)
-        self.link = LockstepLink(self._on_publish, self._on_command)
+        self.link = LockstepLink(self._on_publish, self._on_command,
+                                 clock_ns=lambda: int(round(self.clock.now() * 1e9)), vehicle_id=rc.vehicle_id)
         self.agent = Agent(AgentConfig(vehicle_id=rc.vehicle_id, control_hz=rc.control_hz, params=p,
                                        estimator=rc.estimator, plan_overrides=tuple(rc.plan_overrides.items()),
                                        controller_file=rc.controller_file, safety_file=rc.safety_file),
