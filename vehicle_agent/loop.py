@@ -97,6 +97,8 @@ class Agent:
             self._integrator = BetaIntegrator()
         self.last_out: Optional[safety.SafetyOutput] = None
         self.stopped = False
+        self._t_prev: Optional[float] = None
+        self.step_dt = self.dt
 
     # ------------------------------------------------------------ helpers
     def _next_seq(self, stream: str) -> int:
@@ -146,20 +148,38 @@ class Agent:
         from .estimation.ukf import UkfMeasurement
 
         tau = [x if math.isfinite(x) else 0.0 for x in m.tau_meas]
-        self.est.predict(tau, self.dt)
+        self.est.predict(tau, self.step_dt)
         self.est.update(UkfMeasurement(gyro_r=m.gyro_z, ax=m.ax, ay=m.ay, wheel_speed=list(m.omega)))
         self.est_out = self.est.estimate()
         if math.isfinite(m.ax) and math.isfinite(m.ay) and math.isfinite(m.r) and math.isfinite(m.u):
-            self.beta_int = self._integrator.step(m.ax, m.ay, m.r, m.u, self.dt)
+            self.beta_int = self._integrator.step(m.ax, m.ay, m.r, m.u, self.step_dt)
         e = self.est_out
         c, s = math.cos(self.pose[2]), math.sin(self.pose[2])
-        self.pose[0] += (e.u * c - e.v * s) * self.dt
-        self.pose[1] += (e.u * s + e.v * c) * self.dt
-        self.pose[2] += e.r * self.dt
+        self.pose[0] += (e.u * c - e.v * s) * self.step_dt
+        self.pose[1] += (e.u * s + e.v * c) * self.step_dt
+        self.pose[2] += e.r * self.step_dt
 
     # --------------------------------------------------------------- step
+    def _period(self, t: float) -> float:
+        """This period's length: nominal unless the loop really ran late.
+
+        On a host that delays the loop, the controller, the estimator and the
+        dead reckoning integrate the time that actually passed (at most 4
+        periods, beyond which the supervisor's timeouts decide), so a
+        manoeuvre follows the car's real time. In lockstep the clock steps
+        exactly one period and this is always the nominal dt (bit-identical
+        logs)."""
+        prev, self._t_prev = self._t_prev, t
+        if prev is None:
+            return self.dt
+        el = t - prev
+        if abs(el - self.dt) < 1e-6:
+            return self.dt
+        return min(max(el, 0.25 * self.dt), 4.0 * self.dt)
+
     def step(self) -> safety.SafetyOutput:
         t = self.clock.now()
+        self.step_dt = self._period(t)
         io = self.io
         io.poll(t)
         jump, cks, estop_can, estop_src = io.take_flags()
@@ -205,7 +225,7 @@ class Agent:
             beta_m = self.est_out.beta if (self.cp.beta_feedback and self.est_out) else math.nan
             u_c = m.u if math.isfinite(m.u) else 0.0
             r_c = m.r if math.isfinite(m.r) else 0.0
-            self.cs, tau_req = ctl.step(self.cp, self.plan, self.cs, ctl.Measurement(u_c, r_c, beta_m), self.dt)
+            self.cs, tau_req = ctl.step(self.cp, self.plan, self.cs, ctl.Measurement(u_c, r_c, beta_m), self.step_dt)
             if self.cs.done and "stop" not in verbs and self.sup.state == safety.State.RUNNING:
                 verbs.append("stop")  # the manoeuvre is over: ramp out and stay armed
         else:
