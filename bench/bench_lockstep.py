@@ -6,31 +6,43 @@ Runs, side by side in one process and repeated (median reported):
   run/ukf    the same with the UKF (the default agent)
   run/ukf/virtual  the same on python-can's threaded `virtual` bus instead of the `lockstep` interface
 then one profiled run/ukf split by component (timers wrapped around the component entry points).
-Usage: python bench/bench_lockstep.py [--repeats 3] [--hold 4]
+
+With --baseline REV, instead: every configuration is run alternately by the code at git revision REV
+(checked out into a temporary worktree) and by the working tree, each run in a fresh process, and
+the table shows both medians, the speed-up, and whether the two wrote byte-identical MCAP logs
+(they must, for the same seed, unless a change was meant to alter results).
+
+Usage: python bench/bench_lockstep.py [--repeats 3] [--hold 4] [--baseline REV]
 CPU seconds (process_time) are used for the ratio: the machine is shared, wall time is noise.
 """
 from __future__ import annotations
 
 import argparse
+import hashlib
+import os
 import statistics
+import subprocess
 import sys
 import tempfile
 import time
 from collections import defaultdict
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
 
 
-def _sim(hold):
+def _sim(hold, out=None):
     from hil.sim_run import run_sim
 
-    out = tempfile.mktemp(suffix=".mcap")
+    out = out or tempfile.mktemp(suffix=".mcap")
     recs = run_sim("circle", out, seed=1, hold_s=hold)
     return recs[-1].t
 
 
-def _run(hold, estimator, bus="lockstep", timers=None):
+def _run(hold, estimator, bus="lockstep", timers=None, out=None):
     from hil.can_lockstep import LockstepRun, RunConfig
 
-    out = tempfile.mktemp(suffix=".mcap")
+    out = out or tempfile.mktemp(suffix=".mcap")
     r = LockstepRun(RunConfig(scenario="circle", seed=1, estimator=estimator, bus_interface=bus,
                               plan_overrides={"hold_s": hold}), out=out)
     if timers is not None:
@@ -39,7 +51,7 @@ def _run(hold, estimator, bus="lockstep", timers=None):
     return r.clock.now()
 
 
-def _plant_only(seconds):
+def _plant_only(seconds, out=None):
     from hil.plant import Plant
 
     p = Plant()
@@ -94,21 +106,87 @@ def measure(fn, repeats):
     return statistics.median(xs), min(xs), max(xs)
 
 
+# name, what --child runs, whether it writes a log
+CONFIGS = {
+    "sim": ("sim (no CAN)", lambda hold, out: _sim(hold, out), True),
+    "run-none": ("run over CAN, no estimator", lambda hold, out: _run(hold, "none", out=out), True),
+    "run-ukf": ("run over CAN, UKF", lambda hold, out: _run(hold, "ukf", out=out), True),
+    "run-ukf-virtual": ("run over CAN, UKF, python-can virtual bus",
+                        lambda hold, out: _run(hold, "ukf", "virtual", out=out), True),
+    "plant": ("plant alone (RK4 at 1 kHz)", lambda hold, out: _plant_only(hold + 7.0), False),
+}
+
+
+def _child(name: str, hold: float, out: str | None) -> int:
+    """One timed run in this process (after a short untimed one for the imports); prints the ratio."""
+    fn = CONFIGS[name][1]
+    fn(min(hold, 0.5), None)
+    c0 = time.process_time()
+    sim_t = fn(hold, out)
+    print(sim_t / (time.process_time() - c0))
+    return 0
+
+
+def _worktree(rev: str, where: str) -> None:
+    subprocess.run(["git", "-C", str(REPO), "worktree", "add", "--detach", where, rev],
+                   check=True, capture_output=True, text=True)
+
+
+def _baseline(rev: str, repeats: int, hold: float) -> int:
+    """Alternate fresh processes of REV and of the working tree; medians, speed-up, log identity."""
+    tmp = tempfile.mkdtemp(prefix="bench-lockstep-")
+    wt = os.path.join(tmp, "baseline")
+    _worktree(rev, wt)
+    try:
+        print(f"baseline: {rev} ({wt}); current: the working tree {REPO}")
+        print(f"{'configuration':<44}{'before':>9}{'after':>9}{'speed-up':>10}  identical log")
+        for name, (label, _, logs) in CONFIGS.items():
+            ratios: dict[str, list[float]] = {"before": [], "after": []}
+            digests: dict[str, set] = {"before": set(), "after": set()}
+            for i in range(repeats):
+                for side, root in (("before", wt), ("after", str(REPO))):
+                    out = os.path.join(tmp, f"{name}-{side}-{i}.mcap") if logs else None
+                    env = dict(os.environ, PYTHONPATH=root)
+                    cmd = [sys.executable, str(Path(__file__).resolve()), "--child", name, "--hold", str(hold)]
+                    if out:
+                        cmd += ["--out", out]
+                    p = subprocess.run(cmd, env=env, capture_output=True, text=True, cwd=tmp)
+                    if p.returncode != 0:
+                        print(f"{label}: {side} run failed:\n{p.stderr.strip()[-2000:]}")
+                        return 1
+                    ratios[side].append(float(p.stdout.strip().splitlines()[-1]))
+                    if out:
+                        digests[side].add(hashlib.sha256(Path(out).read_bytes()).hexdigest())
+                        os.unlink(out)
+            b, a = statistics.median(ratios["before"]), statistics.median(ratios["after"])
+            same = "-" if not logs else ("yes" if digests["before"] == digests["after"]
+                                         and len(digests["after"]) == 1 else "NO")
+            print(f"{label:<44}{b:>8.1f}x{a:>8.1f}x{a / b:>9.2f}x  {same}")
+        print(f"(medians of {repeats} alternating runs each, x real time in CPU seconds, hold {hold} s)")
+    finally:
+        subprocess.run(["git", "-C", str(REPO), "worktree", "remove", "--force", wt], capture_output=True)
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--hold", type=float, default=4.0, help="hold seconds of the circle (run length ~ hold + 7 s)")
+    ap.add_argument("--baseline", metavar="REV", help="compare with the code at this git revision (fresh processes)")
+    ap.add_argument("--child", choices=sorted(CONFIGS), help=argparse.SUPPRESS)
+    ap.add_argument("--out", help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
+    if a.repeats < 1 or not a.hold > 0:
+        ap.error("--repeats must be >= 1 and --hold > 0")
+    if a.child:
+        return _child(a.child, a.hold, a.out)
+    if a.baseline:
+        return _baseline(a.baseline, a.repeats, a.hold)
     print(f"command: python bench/bench_lockstep.py --repeats {a.repeats} --hold {a.hold}")
-    rows = [("sim (no CAN)", lambda: _sim(a.hold)),
-            ("run over CAN, no estimator", lambda: _run(a.hold, "none")),
-            ("run over CAN, UKF", lambda: _run(a.hold, "ukf")),
-            ("run over CAN, UKF, python-can virtual bus", lambda: _run(a.hold, "ukf", "virtual")),
-            ("plant alone (RK4 at 1 kHz)", lambda: _plant_only(a.hold + 7.0))]
     print(f"{'configuration':<44}{'x real time (CPU)':>20}{'min':>8}{'max':>8}")
-    for name, fn in rows:
-        med, lo, hi = measure(fn, a.repeats)
-        print(f"{name:<44}{med:>20.1f}{lo:>8.1f}{hi:>8.1f}")
+    for name, (label, fn, _) in CONFIGS.items():
+        med, lo, hi = measure(lambda: fn(a.hold, None), a.repeats)
+        print(f"{label:<44}{med:>20.1f}{lo:>8.1f}{hi:>8.1f}")
     timers: dict = defaultdict(float)
     c0 = time.process_time()
     sim_t = _run(a.hold, "ukf", timers=timers)

@@ -9,20 +9,26 @@ machine load hits all of them alike:
                   (euler, and rk4 as the naive implementation would be)
   trivial model   filterpy's stock UKF with the same dimensions and a linear
                   fx/hx, i.e. the floor set by filterpy's own bookkeeping
+  at REV          (with --baseline REV) the shipped configuration of ukf.py at
+                  that git revision, checked to give bit-identical estimates
 
 Wall time (perf_counter) includes preemption by other processes; CPU time
 (thread_time) does not, and its minimum approximates the cost on an idle
 core. The target is p99 < 1 ms wall per step.
 
-    python bench/bench_ukf.py [--steps 2000] [--no-gc]
+    python bench/bench_ukf.py [--steps 2000] [--no-gc] [--baseline REV]
 """
 from __future__ import annotations
 
 import argparse
 import gc
+import importlib.util
 import math
 import os
+import subprocess
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter
@@ -32,6 +38,19 @@ from vehicle_agent.estimation import SideslipUKF, UkfMeasurement, UkfTuning
 from vehicle_agent.params import SIM
 
 DT = 0.005
+REPO = Path(__file__).resolve().parents[1]
+
+
+def baseline_ukf(rev: str):
+    """vehicle_agent/estimation/ukf.py as of git revision rev, as a module beside the current one."""
+    src = subprocess.run(["git", "-C", str(REPO), "show", f"{rev}:vehicle_agent/estimation/ukf.py"],
+                         capture_output=True, text=True, check=True).stdout
+    spec = importlib.util.spec_from_loader("vehicle_agent.estimation._ukf_baseline", loader=None)
+    mod = importlib.util.module_from_spec(spec)
+    mod.__package__ = "vehicle_agent.estimation"
+    sys.modules[spec.name] = mod                # dataclasses look their module up there
+    exec(compile(src, f"{rev}:vehicle_agent/estimation/ukf.py", "exec"), mod.__dict__)
+    return mod
 
 
 def drift_data(n: int, seed: int) -> np.ndarray:
@@ -77,13 +96,20 @@ class Trivial:
 
 
 class Real:
-    def __init__(self, batched: bool, scheme: str):
-        self.f = SideslipUKF(SIM, UkfTuning.default().with_(scheme=scheme), DT, batched=batched)
+    def __init__(self, batched: bool, scheme: str, mod=None):
+        self.m = mod
+        if mod is None:
+            self.f = SideslipUKF(SIM, UkfTuning.default().with_(scheme=scheme), DT, batched=batched)
+        else:
+            self.f = mod.SideslipUKF(SIM, mod.UkfTuning.default().with_(scheme=scheme), DT, batched=batched)
+        self.out = []
 
     def step(self, s):
-        self.f.update(UkfMeasurement(s[0], s[1], s[2], s[3:7], tau=s[7:11]))
-        self.f.estimate()
+        M = UkfMeasurement if self.m is None else self.m.UkfMeasurement
+        self.f.update(M(s[0], s[1], s[2], s[3:7], tau=s[7:11]))
+        e = self.f.estimate()
         self.f.predict(s[7:11])
+        self.out.append((e.u, e.v, e.r, e.beta, e.beta_std))
 
 
 def main(argv=None) -> int:
@@ -91,6 +117,7 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=2000, help="steps per variant (5 ms each)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-gc", action="store_true", help="disable the cyclic GC while timing")
+    ap.add_argument("--baseline", metavar="REV", help="also time the shipped configuration of ukf.py at this revision")
     a = ap.parse_args(argv)
     if a.steps < 10:
         ap.error("--steps must be at least 10")
@@ -103,6 +130,8 @@ def main(argv=None) -> int:
         "per-point rk4 (filterpy loop)": Real(False, "rk4"),
         "trivial model (filterpy floor)": Trivial(),
     }
+    if a.baseline:
+        variants[f"batched euler at {a.baseline}"] = Real(True, "euler", baseline_ukf(a.baseline))
     wall = {k: np.empty(a.steps) for k in variants}
     cpu = {k: np.empty(a.steps) for k in variants}
     if a.no_gc:
@@ -130,6 +159,12 @@ def main(argv=None) -> int:
         w, c = wall[name], cpu[name]
         print(f"{name:34s} {np.median(w):9.0f} {np.percentile(w, 99):9.0f} {w.max():9.0f} "
               f"{c.min():8.0f} {np.median(c):8.0f} {np.percentile(c, 99):8.0f}")
+    if a.baseline:
+        old = variants[f"batched euler at {a.baseline}"]
+        same = old.out == variants["batched euler (shipped)"].out
+        c_old, c_new = cpu[f"batched euler at {a.baseline}"], cpu["batched euler (shipped)"]
+        print(f"shipped vs {a.baseline}: cpu median x{np.median(c_old) / np.median(c_new):.2f} faster; "
+              f"estimates {'bit-identical' if same else 'DIFFERENT'} over {a.steps} steps")
     w = wall["batched euler (shipped)"]
     ok = np.percentile(w, 99) < 1000.0
     print(f"shipped p99 wall {np.percentile(w, 99):.0f} us: {'meets' if ok else 'MISSES'} the 1 ms target; "

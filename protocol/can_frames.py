@@ -68,8 +68,18 @@ def _nodes(node_ids: tuple[int, ...]) -> frozenset[int]:
     return frozenset(_od.validate_node_ids(node_ids))
 
 
+_ODRIVE_TYPES = frozenset(_od.MESSAGE_TYPES.values())
+_PROJECT_TYPES = frozenset((DriftEstop, ImuGyro, ImuAccel, ImuStatus))
+_DEFAULT_NODES = frozenset(_od.validate_node_ids(DEFAULT_NODE_IDS))
+
+
 def encode(msg: Message, limits: Limits = DEFAULT_LIMITS) -> tuple[int, bytes]:
     """(arbitration_id, data) of a message; FrameError if it must not go on the bus."""
+    t = msg.__class__
+    if t in _ODRIVE_TYPES:
+        return msg.encode(limits)
+    if t in _PROJECT_TYPES:
+        return msg.encode()
     if isinstance(msg, OdriveMessage):
         if type(msg) not in _od.MESSAGE_TYPES.values():
             raise FrameError(f"{type(msg).__name__} is not a CANSimple message of this bus", "type")
@@ -91,10 +101,13 @@ def decode(
     RR by convention; any order is accepted here). A ValueError (not a
     FrameError) means the node-id configuration itself is wrong.
     """
-    nodes = _nodes(tuple(node_ids))
-    if not is_int(arbitration_id) or not 0 <= arbitration_id <= 0x7FF:
+    nodes = _DEFAULT_NODES if node_ids is DEFAULT_NODE_IDS else _nodes(tuple(node_ids))
+    if arbitration_id.__class__ is not int:
+        if not is_int(arbitration_id) or not 0 <= arbitration_id <= 0x7FF:
+            raise FrameError(f"arbitration id {arbitration_id!r} is not an 11-bit id", "unknown_id")
+        arbitration_id = int(arbitration_id)
+    elif not 0 <= arbitration_id <= 0x7FF:
         raise FrameError(f"arbitration id {arbitration_id!r} is not an 11-bit id", "unknown_id")
-    arbitration_id = int(arbitration_id)
     if len(data) > 8:
         raise FrameError(f"DLC {len(data)} > 8 on classic CAN", "bad_dlc")
     if arbitration_id in PROJECT_BLOCK:

@@ -107,16 +107,29 @@ def _check_nibble(counter: int) -> int:
 
 
 def _pack_vec(name: str, counter: int, xyz: tuple[float, float, float], lsb: float) -> bytes:
+    x, y, z = xyz
+    if (counter.__class__ is int and 0 <= counter <= 15 and x.__class__ is float and y.__class__ is float
+            and z.__class__ is float and x - x == 0.0 and y - y == 0.0 and z - z == 0.0):
+        # fast path, the same arithmetic as to_raw; anything out of range takes the checked loop below
+        rx, ry, rz = round(x / lsb), round(y / lsb), round(z / lsb)
+        if _RAW_MIN <= rx <= _RAW_MAX and _RAW_MIN <= ry <= _RAW_MAX and _RAW_MIN <= rz <= _RAW_MAX:
+            return _U64.pack(counter << 60 | (rz & _MASK) << 40 | (ry & _MASK) << 20 | (rx & _MASK))
     word = int(_check_nibble(counter)) << 60
     for i, (axis, v) in enumerate(zip("xyz", xyz)):
         word |= (to_raw(f"{name}.{axis}", v, lsb, FIELD_BITS) & _MASK) << (FIELD_BITS * i)
     return _U64.pack(word)
 
 
+_SIGN = 1 << (FIELD_BITS - 1)
+_LOW = _SIGN - 1
+
+
 def _unpack_vec(data: bytes, lsb: float) -> tuple[int, tuple[float, float, float]]:
     (word,) = _U64.unpack(data)
-    xyz = tuple(sign_extend((word >> (FIELD_BITS * i)) & _MASK, FIELD_BITS) * lsb for i in range(3))
-    return word >> 60, xyz  # type: ignore[return-value]
+    a, b, c = word & _MASK, (word >> FIELD_BITS) & _MASK, (word >> (2 * FIELD_BITS)) & _MASK
+    # sign_extend written out
+    xyz = (((a & _LOW) - (a & _SIGN)) * lsb, ((b & _LOW) - (b & _SIGN)) * lsb, ((c & _LOW) - (c & _SIGN)) * lsb)
+    return word >> 60, xyz
 
 
 @dataclass(frozen=True)
@@ -131,9 +144,14 @@ class ImuGyro:
 
     ARB_ID = GYRO_ID
     DLC = 8
+    _enc = None  # the encoded payload, kept by encode() (not a field: no effect on eq, repr, replace)
 
     def encode(self) -> tuple[int, bytes]:
-        return GYRO_ID, _pack_vec("gyro", self.counter, (self.x, self.y, self.z), GYRO_LSB)
+        data = self._enc
+        if data is None:
+            data = _pack_vec("gyro", self.counter, (self.x, self.y, self.z), GYRO_LSB)
+            object.__setattr__(self, "_enc", data)
+        return GYRO_ID, data
 
     @classmethod
     def from_payload(cls, data: bytes) -> "ImuGyro":
@@ -153,9 +171,14 @@ class ImuAccel:
 
     ARB_ID = ACCEL_ID
     DLC = 8
+    _enc = None
 
     def encode(self) -> tuple[int, bytes]:
-        return ACCEL_ID, _pack_vec("accel", self.counter, (self.x, self.y, self.z), ACCEL_LSB)
+        data = self._enc
+        if data is None:
+            data = _pack_vec("accel", self.counter, (self.x, self.y, self.z), ACCEL_LSB)
+            object.__setattr__(self, "_enc", data)
+        return ACCEL_ID, data
 
     @classmethod
     def from_payload(cls, data: bytes) -> "ImuAccel":
@@ -177,9 +200,15 @@ class ImuStatus:
 
     ARB_ID = STATUS_ID
     DLC = 8
+    _enc = None
 
     def header(self) -> bytes:
         """Bytes 0-6 (everything the CRC covers from this frame)."""
+        c, f, t, tc, crc, rs = self.counter, self.flags, self.t_us, self.temperature_c, self.crc, self.reserved
+        if (c.__class__ is int and f.__class__ is int and t.__class__ is int and tc.__class__ is int
+                and crc.__class__ is int and rs.__class__ is int and 0 <= c <= 255 and 0 <= f <= 255
+                and 0 <= t <= 0xFFFF and -128 <= tc <= 127 and 0 <= crc <= 255 and 0 <= rs <= 0xFFFF):
+            return _STATUS.pack(c, f, t, tc, rs)
         for name, v, lo, hi in (
             ("counter", self.counter, 0, 255),
             ("flags", self.flags, 0, 255),
@@ -193,7 +222,11 @@ class ImuStatus:
         return _STATUS.pack(int(self.counter), int(self.flags), int(self.t_us), int(self.temperature_c), int(self.reserved))
 
     def encode(self) -> tuple[int, bytes]:
-        return STATUS_ID, self.header() + bytes([int(self.crc)])
+        data = self._enc
+        if data is None:
+            data = self.header() + bytes([int(self.crc)])
+            object.__setattr__(self, "_enc", data)
+        return STATUS_ID, data
 
     @classmethod
     def from_payload(cls, data: bytes) -> "ImuStatus":
@@ -209,8 +242,9 @@ def decode_imu(arbitration_id: int, data: bytes) -> ImuMessage:
     cls = _TYPES.get(arbitration_id)
     if cls is None:
         raise FrameError(f"id 0x{arbitration_id:03X} is not an IMU frame", "unknown_id")
-    check_dlc(cls.__name__, data, (8,))
-    return cls.from_payload(bytes(data))
+    if len(data) != 8:
+        check_dlc(cls.__name__, data, (8,))
+    return cls.from_payload(data if data.__class__ is bytes else bytes(data))
 
 
 @dataclass(frozen=True)
@@ -297,10 +331,11 @@ class ImuAssembler:
         self.bad = 0
 
     def push(self, msg: ImuMessage) -> ImuSample | None:
-        if isinstance(msg, ImuGyro):
+        cls = msg.__class__
+        if cls is ImuGyro or (cls is not ImuStatus and cls is not ImuAccel and isinstance(msg, ImuGyro)):
             self._gyro = msg
             return None
-        if isinstance(msg, ImuAccel):
+        if cls is ImuAccel or (cls is not ImuStatus and isinstance(msg, ImuAccel)):
             self._accel = msg
             return None
         if not isinstance(msg, ImuStatus):

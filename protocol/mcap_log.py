@@ -30,8 +30,10 @@ import warnings
 from dataclasses import dataclass, field
 from typing import Any, Iterable, Iterator, Optional, Union
 
+from mcap._chunk_builder import ChunkBuilder
+from mcap.data_stream import RecordBuilder
 from mcap.opcode import Opcode
-from mcap.records import Channel, Chunk, DataEnd, Footer, Header, Message, Schema, Statistics
+from mcap.records import Channel, Chunk, DataEnd, Footer, Header, Message, MessageIndex, Schema, Statistics
 from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import CompressionType, IndexType, Writer
 
@@ -77,6 +79,43 @@ class Truncation:
 
 # --- writer ---------------------------------------------------------------
 
+_MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # opcode, record length, channel, sequence, log time, publish time
+_OP_MESSAGE = int(Opcode.MESSAGE)
+_OP_MESSAGE_INDEX = int(Opcode.MESSAGE_INDEX)
+
+
+class _PackedMessageIndex(MessageIndex):
+    """mcap's MessageIndex with its per-entry write loop done as one struct.pack (same bytes)."""
+
+    def write(self, stream: RecordBuilder):
+        n = len(self.records)
+        flat = [v for rec in self.records for v in rec]
+        stream.write(struct.pack(f"<BQHI{2 * n}Q", _OP_MESSAGE_INDEX, 6 + 16 * n, self.channel_id, 16 * n, *flat))
+
+
+def _writer_internals(w: Writer):
+    """(statistics, chunk builder) of an mcap Writer, or None if this mcap's layout is not the known one.
+
+    The fast path of McapLogWriter.write appends Message records to the open
+    chunk itself, byte for byte what Writer.add_message writes (mcap 1.x:
+    Message.write through RecordBuilder), and keeps the Writer's statistics,
+    chunk time range and message index exactly as add_message would, so
+    finish() writes the same summary. Anything unexpected -> the plain API.
+    """
+    stats = getattr(w, "_Writer__statistics", None)
+    cb = getattr(w, "_Writer__chunk_builder", None)
+    if not isinstance(stats, Statistics) or not isinstance(cb, ChunkBuilder):
+        return None
+    rw = getattr(cb, "record_writer", None)
+    if not isinstance(rw, RecordBuilder) or not hasattr(rw, "_buffer"):
+        return None
+    if not all(hasattr(cb, a) for a in ("message_indices", "num_messages", "message_start_time",
+                                        "message_end_time")):
+        return None
+    if getattr(w, "_Writer__chunk_size", None) != 1 << 62:  # add_message's size trigger must be off
+        return None
+    return stats, cb
+
 class McapLogWriter:
     """Append-only MCAP writer whose open chunk is bounded in time and size.
 
@@ -86,6 +125,9 @@ class McapLogWriter:
     fsync=True also fsyncs after each chunk, for power loss (not needed for
     SIGKILL: flushed data is in the kernel already).
     """
+
+    fast_path = True
+    """Append messages to the open chunk directly (same bytes as mcap's add_message); False: the plain API."""
 
     def __init__(
         self,
@@ -124,6 +166,7 @@ class McapLogWriter:
             use_chunking=True,
         )
         self._w.start(profile=profile, library=library)
+        self._fast = _writer_internals(self._w) if McapLogWriter.fast_path else None
         self._schema_ids: dict[tuple[str, bytes], int] = {}
         self._channels: dict[str, tuple[int, str]] = {}  # topic -> (channel id, schema name)
         self._chunk_bytes = 0
@@ -165,25 +208,32 @@ class McapLogWriter:
         payload). Only the first call for a topic uses schema; later calls
         must give the same schema_name.
         """
-        if isinstance(message, (bytes, bytearray, memoryview)):
+        cls = message.__class__
+        if cls is bytes:
+            data = message
+        elif isinstance(message, (bytes, bytearray, memoryview)):
             data = bytes(message)
-        elif isinstance(message, str):
+        elif cls is str:
             data = message.encode("utf-8")
         elif isinstance(message, _messages.Message):
             data = message.encode()
         elif isinstance(message, dict):
             try:
-                data = _ENC.encode(message).encode("ascii")
+                data = _messages._dumps_ascii(message)  # = _ENC.encode(message).encode("ascii")
             except (TypeError, ValueError) as e:
                 raise McapLogError(f"{topic}: message is not JSON-encodable: {e}") from None
+        elif isinstance(message, str):
+            data = message.encode("utf-8")
         else:
             raise McapLogError(f"{topic}: message must be a dict, Message or JSON bytes, got {type(message).__name__}")
-        log_time = int(log_time_ns)
+        log_time = log_time_ns if log_time_ns.__class__ is int else int(log_time_ns)
         if log_time < 0:
             raise McapLogError(f"{topic}: log_time_ns must be >= 0, got {log_time}")
         pub = log_time if publish_time_ns is None else int(publish_time_ns)
+        seq = sequence & 0xFFFFFFFF
         with self._lock:
-            self._check_open()
+            if self._closed or self._error is not None:
+                self._check_open()
             entry = self._channels.get(topic)
             if entry is None:
                 entry = self._register(topic, schema_name, schema)
@@ -192,7 +242,10 @@ class McapLogWriter:
             if self._chunk_messages == 0:
                 self._chunk_opened = self._now()
             try:
-                self._w.add_message(entry[0], log_time, data, pub, sequence & 0xFFFFFFFF)
+                if self._fast is not None:
+                    self._append(entry[0], log_time, data, pub, seq)
+                else:
+                    self._w.add_message(entry[0], log_time, data, pub, seq)
             except Exception as e:  # pragma: no cover - I/O failure
                 self._error = e
                 raise
@@ -202,6 +255,37 @@ class McapLogWriter:
             if (self._chunk_bytes >= self.chunk_size_bytes
                     or self._now() - self._chunk_opened >= self.max_chunk_interval_s):
                 self._end_chunk()
+
+    def _append(self, cid: int, log_time: int, data: bytes, pub: int, seq: int) -> None:
+        """Writer.add_message(cid, log_time, data, pub, seq) for a chunked writer, done in place.
+
+        Same statistics updates, chunk time range and message index entries
+        in the same order, and the Message record as one pack + write
+        instead of seven RecordBuilder calls. Caller holds the lock.
+        """
+        st, cb = self._fast
+        if st.message_count == 0:
+            st.message_start_time = log_time
+        elif log_time < st.message_start_time:
+            st.message_start_time = log_time
+        if log_time > st.message_end_time:
+            st.message_end_time = log_time
+        st.channel_message_counts[cid] += 1
+        st.message_count += 1
+        if cb.num_messages == 0:
+            cb.message_start_time = log_time
+        elif log_time < cb.message_start_time:
+            cb.message_start_time = log_time
+        if log_time > cb.message_end_time:
+            cb.message_end_time = log_time
+        idx = cb.message_indices.get(cid)
+        if idx is None:
+            idx = cb.message_indices[cid] = _PackedMessageIndex(channel_id=cid, records=[])
+        buf = cb.record_writer._buffer
+        idx.records.append((log_time, buf.tell()))
+        cb.num_messages += 1
+        buf.write(_MESSAGE_HEAD.pack(_OP_MESSAGE, 22 + len(data), cid, seq, log_time, pub))
+        buf.write(data)
 
     def write_message(self, topic: str, msg: "_messages.Message", log_time_ns: int,
                       publish_time_ns: Optional[int] = None) -> None:

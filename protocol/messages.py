@@ -587,6 +587,21 @@ def _struct(cls):
 
 
 _ENCODER = json.JSONEncoder(ensure_ascii=True, allow_nan=False, separators=(",", ":"), check_circular=False)
+try:
+    # _ENCODER.encode(d) builds this C encoder afresh on every call (json.encoder.iterencode);
+    # one instance with the same settings gives the same text without that cost.
+    from json.encoder import c_make_encoder as _c_make_encoder, encode_basestring_ascii as _ascii_str
+
+    _C_ENCODER = _c_make_encoder(None, _ENCODER.default, _ascii_str, None, ":", ",", False, False, False)
+except (ImportError, TypeError):  # pragma: no cover - a Python without the C accelerator
+    _C_ENCODER = None
+
+
+def _dumps_ascii(d: dict) -> bytes:
+    """_ENCODER.encode(d).encode("ascii") for a dict (same text, same TypeError/ValueError)."""
+    if _C_ENCODER is None:  # pragma: no cover
+        return _ENCODER.encode(d).encode("ascii")
+    return "".join(_C_ENCODER(d, 0)).encode("ascii")
 
 
 def _reject_constant(name: str):
@@ -613,7 +628,7 @@ class Message(_Struct):
     def encode(self) -> bytes:
         d = self.to_dict()
         try:
-            return _ENCODER.encode(d).encode("ascii")
+            return _dumps_ascii(d)
         except (TypeError, ValueError) as e:  # only free-form dicts (Command.args) get here
             raise MessageError(f"{self.schema_name}: cannot encode as JSON: {e}") from None
 

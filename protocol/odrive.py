@@ -221,6 +221,8 @@ DEFAULT_LIMITS = Limits()
 
 
 def arbitration_id(node_id: int, cmd: int) -> int:
+    if node_id.__class__ is int and 0 <= node_id <= NODE_ID_MAX and node_id not in RESERVED_NODE_IDS:
+        return node_id << 5 | int(cmd)
     if not (is_int(node_id) and 0 <= node_id <= NODE_ID_MAX):
         raise FrameError(f"node_id {node_id!r} not in 0..{NODE_ID_MAX}", "unknown_id")
     if node_id in RESERVED_NODE_IDS:
@@ -267,6 +269,56 @@ def _range(name: str, value: float, lo: float, hi: float) -> None:
         raise FrameError(f"{name}={value!r} outside [{lo:g}, {hi:g}]", "range")
 
 
+class _Bounds:
+    """A Limits' bounds exactly as _range widens them, computed once per Limits object.
+
+    The fast paths below compare with these and hand anything outside, or
+    anything odd, to the checked code, which raises the precise FrameError.
+    """
+
+    __slots__ = ("limits", "tq", "est", "vel", "volt", "cur")
+
+    def __init__(self, limits: "Limits"):
+        def b(lo: float, hi: float) -> tuple[float, float]:
+            return -_f32_ceil(-lo), _f32_ceil(hi)
+
+        self.limits = limits
+        self.tq = b(-limits.torque_abs_max, limits.torque_abs_max)
+        self.est = b(-limits.torque_estimate_abs_max, limits.torque_estimate_abs_max)
+        self.vel = b(-limits.vel_abs_max, limits.vel_abs_max)
+        self.volt = b(0.0, limits.bus_voltage_max)
+        self.cur = b(-limits.bus_current_abs_max, limits.bus_current_abs_max)
+
+
+_BOUNDS: dict[int, _Bounds] = {}
+
+
+def _bounds(limits: "Limits") -> _Bounds:
+    b = _BOUNDS.get(id(limits))
+    if b is None or b.limits is not limits:  # (the entry keeps its Limits alive, so ids are not reused)
+        if len(_BOUNDS) > 64:
+            _BOUNDS.clear()
+        b = _BOUNDS[id(limits)] = _Bounds(limits)
+    return b
+
+
+_F32x2 = struct.Struct("<ff")
+_F32 = struct.Struct("<f")
+_ZERO4 = bytes(4)
+
+
+def _wire2(a, b):
+    """(8 bytes, a32, b32) for two finite floats that fit float32, else None (take the checked path)."""
+    if a.__class__ is float and b.__class__ is float and a - a == 0.0 and b - b == 0.0:
+        try:
+            data = _F32x2.pack(a, b)
+        except (OverflowError, struct.error):
+            return None
+        a32, b32 = _F32x2.unpack(data)
+        return data, a32, b32
+    return None
+
+
 def _wire(name: str, value: float) -> tuple[bytes, float]:
     """(float32 bytes, the float32 value a receiver will see)."""
     data = pack_f32(name, value)
@@ -291,6 +343,7 @@ def _enum(name: str, enum: type[IntEnum], value: int) -> IntEnum:
 _U32 = struct.Struct("<I")
 _U32U32 = struct.Struct("<II")
 _HB = struct.Struct("<IBBB")
+_HB8 = struct.Struct("<IBBBB")  # _HB plus the reserved zero byte 7
 
 
 @dataclass(frozen=True)
@@ -330,6 +383,10 @@ class Heartbeat(OdriveMessage):
     ACCEPT_DLC = (8,)
 
     def payload(self, limits=DEFAULT_LIMITS):
+        e, st, res = self.axis_error, self.axis_state, self.procedure_result
+        if (e.__class__ is int and st.__class__ is int and res.__class__ is int
+                and 0 <= e <= 0xFFFFFFFF and 0 <= st <= 0xFF and 0 <= res <= 0xFF):
+            return _HB8.pack(e, st, res, 1 if self.trajectory_done else 0, 0)
         return _HB.pack(
             _uint("axis_error", self.axis_error, 32),
             _uint("axis_state", self.axis_state, 8),
@@ -421,6 +478,11 @@ class GetEncoderEstimates(OdriveMessage):
         _range("vel_rev_s", vel, -limits.vel_abs_max, limits.vel_abs_max)
 
     def payload(self, limits=DEFAULT_LIMITS):
+        w = _wire2(self.pos_rev, self.vel_rev_s)
+        if w is not None:
+            lo, hi = _bounds(limits).vel
+            if lo <= w[2] <= hi:
+                return w[0]
         p, _ = _wire("pos_rev", self.pos_rev)
         v, vel = _wire("vel_rev_s", self.vel_rev_s)
         self._check(vel, limits)
@@ -470,6 +532,16 @@ class SetInputTorque(OdriveMessage):
         _range("torque_nm", torque, -limits.torque_abs_max, limits.torque_abs_max)
 
     def payload(self, limits=DEFAULT_LIMITS):
+        t = self.torque_nm
+        if t.__class__ is float and t - t == 0.0:
+            try:
+                data = _F32.pack(t)
+            except (OverflowError, struct.error):
+                pass
+            else:
+                lo, hi = _bounds(limits).tq
+                if lo <= _F32.unpack(data)[0] <= hi:
+                    return data + _ZERO4
         data, t = _wire("torque_nm", self.torque_nm)
         self._check(t, limits)
         return data + bytes(4)
@@ -498,6 +570,11 @@ class GetBusVoltageCurrent(OdriveMessage):
         _range("current_a", i, -limits.bus_current_abs_max, limits.bus_current_abs_max)
 
     def payload(self, limits=DEFAULT_LIMITS):
+        w = _wire2(self.voltage_v, self.current_a)
+        if w is not None:
+            b = _bounds(limits)
+            if b.volt[0] <= w[1] <= b.volt[1] and b.cur[0] <= w[2] <= b.cur[1]:
+                return w[0]
         dv, v = _wire("voltage_v", self.voltage_v)
         di, i = _wire("current_a", self.current_a)
         self._check(v, i, limits)
@@ -545,6 +622,11 @@ class GetTorques(OdriveMessage):
         _range("estimate_nm", estimate, -limits.torque_estimate_abs_max, limits.torque_estimate_abs_max)
 
     def payload(self, limits=DEFAULT_LIMITS):
+        w = _wire2(self.target_nm, self.estimate_nm)
+        if w is not None:
+            b = _bounds(limits)
+            if b.tq[0] <= w[1] <= b.tq[1] and b.est[0] <= w[2] <= b.est[1]:
+                return w[0]
         dt, t = _wire("target_nm", self.target_nm)
         de, e = _wire("estimate_nm", self.estimate_nm)
         self._check(t, e, limits)
@@ -574,8 +656,68 @@ MESSAGE_TYPES: dict[int, type[OdriveMessage]] = {
 }
 
 
+def _fast_heartbeat(node_id, data, limits):
+    err, state, result, flags = _HB.unpack_from(data)
+    return Heartbeat(node_id, err, state, result, bool(flags & 1))
+
+
+def _fast_encoder_estimates(node_id, data, limits):
+    pos, vel = _F32x2.unpack(data)
+    if pos - pos == 0.0 and vel - vel == 0.0:
+        lo, hi = _bounds(limits).vel
+        if lo <= vel <= hi:
+            return GetEncoderEstimates(node_id, pos, vel)
+    return None
+
+
+def _fast_torques(node_id, data, limits):
+    t, e = _F32x2.unpack(data)
+    if t - t == 0.0 and e - e == 0.0:
+        b = _bounds(limits)
+        if b.tq[0] <= t <= b.tq[1] and b.est[0] <= e <= b.est[1]:
+            return GetTorques(node_id, t, e)
+    return None
+
+
+def _fast_input_torque(node_id, data, limits):
+    (t,) = _F32.unpack_from(data)
+    if t - t == 0.0:
+        lo, hi = _bounds(limits).tq
+        if lo <= t <= hi:
+            return SetInputTorque(node_id, t)
+    return None
+
+
+def _fast_bus(node_id, data, limits):
+    v, i = _F32x2.unpack(data)
+    if v - v == 0.0 and i - i == 0.0:
+        b = _bounds(limits)
+        if b.volt[0] <= v <= b.volt[1] and b.cur[0] <= i <= b.cur[1]:
+            return GetBusVoltageCurrent(node_id, v, i)
+    return None
+
+
+# cmd -> (decoder of a well-formed frame or None, the DLCs it takes); the cyclic traffic of a run
+_FAST_DECODE = {
+    Cmd.HEARTBEAT: (_fast_heartbeat, (8,)),
+    Cmd.GET_ENCODER_ESTIMATES: (_fast_encoder_estimates, (8,)),
+    Cmd.GET_TORQUES: (_fast_torques, (8,)),
+    Cmd.SET_INPUT_TORQUE: (_fast_input_torque, (4, 8)),
+    Cmd.GET_BUS_VOLTAGE_CURRENT: (_fast_bus, (8,)),
+}
+
+
 def decode_odrive(arbitration_id: int, data: bytes, node_ids=DEFAULT_NODE_IDS, limits: Limits = DEFAULT_LIMITS) -> OdriveMessage:
     """Decode one CANSimple frame addressed to/from a configured node."""
+    # Fast path: a well-formed frame of the cyclic set. Anything it does not
+    # accept (wrong DLC, NaN, out of range, unknown node or cmd) goes through
+    # the checked code below, which raises the FrameError saying why.
+    if arbitration_id.__class__ is int and data.__class__ in (bytes, bytearray):
+        fast = _FAST_DECODE.get(arbitration_id & 0x1F)
+        if fast is not None and len(data) in fast[1] and (arbitration_id >> 5) in node_ids:
+            m = fast[0](arbitration_id >> 5, data, limits)
+            if m is not None:
+                return m
     node_id, cmd = split_id(arbitration_id)
     if node_id not in node_ids:
         raise FrameError(f"id 0x{arbitration_id:03X}: node {node_id} not configured (nodes {tuple(node_ids)})", "unknown_id")
@@ -597,7 +739,8 @@ def decode_odrive(arbitration_id: int, data: bytes, node_ids=DEFAULT_NODE_IDS, l
 def _check_drive(gear_ratio, direction) -> None:
     # Scalars are the per-frame hot path (several calls per wheel per control
     # period): check them without numpy, which costs ~20 us a call.
-    if type(gear_ratio) in (float, int) and type(direction) in (float, int):
+    gc, dc = gear_ratio.__class__, direction.__class__
+    if (gc is float or gc is int) and (dc is float or dc is int):
         if not (math.isfinite(gear_ratio) and gear_ratio > 0):
             raise ValueError(f"gear_ratio must be finite and > 0, got {gear_ratio!r}")
         if direction not in (1, -1):

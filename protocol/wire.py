@@ -60,11 +60,13 @@ class FrameError(ValueError):
 
 def is_int(value) -> bool:
     """An integer (Python or numpy), but not a bool."""
+    if value.__class__ is int:  # the common case, without the ABC isinstance (~0.5 us)
+        return True
     return isinstance(value, numbers.Integral) and not isinstance(value, bool)
 
 
 def check_dlc(name: str, data: bytes, allowed: tuple[int, ...]) -> None:
-    if len(data) not in allowed:
+    if len(data) not in allowed:  # (tuple membership: as cheap as a comparison for 1-2 entries)
         raise FrameError(f"{name}: DLC {len(data)}, expected {' or '.join(map(str, allowed))}", "bad_dlc")
 
 
@@ -72,6 +74,8 @@ _F32 = struct.Struct("<f")
 
 
 def check_finite(name: str, value: float) -> float:
+    if value.__class__ is float and value - value == 0.0:  # x - x is 0.0 exactly for every finite float
+        return value
     if not math.isfinite(value):
         raise FrameError(f"{name} is {value!r}", "nan")
     return value
@@ -131,7 +135,8 @@ def crc8(data: bytes) -> int:
     The AUTOSAR E2E profile-1 CRC: a well-known automotive choice, so any
     tool (or the IMU firmware) can reproduce it from the catalogue entry.
     """
+    table = _CRC8_TABLE
     crc = 0xFF
     for b in data:
-        crc = _CRC8_TABLE[crc ^ b]
+        crc = table[crc ^ b]
     return crc ^ 0xFF

@@ -29,6 +29,18 @@ The filter is filterpy's UnscentedKalmanFilter with MerweScaledSigmaPoints.
 (filterpy 2.0.0 calls fx and hx in a Python loop, one sigma point at a time).
 `batched=False` keeps filterpy's stock per-point path for comparison.
 
+Speed without new numbers: the batched path evaluates the model and the
+filter algebra with exactly the numpy operations of the straightforward
+code (model.body_accel_batch, filterpy's predict/update/unscented
+transform), only with fewer calls: the tyre forces of all wheels and sigma
+points stacked into one array, the Euler step on the stacked (u, v, r)
+rows, the posterior's Cholesky factor reused by the next predict, numpy's
+LAPACK gufuncs called without np.linalg's wrappers. The results are
+bit-for-bit those of the plain form (a lockstep log does not change by a
+byte). Mind the memory order of the sigma matrices when touching this code:
+it selects the BLAS kernel of the transform's dot products, and with it the
+last bit of the result.
+
 Angles: no state is an angle, so no residual needs wrapping; beta =
 atan2(v, u) is reported in (-pi, pi] (a reversing car reads near +-pi).
 """
@@ -209,18 +221,21 @@ class UkfMeasurement:
 
     def vector(self) -> np.ndarray:
         """[gyro_r, ax, ay, w_FL, w_FR, w_RL, w_RR] with NaN for missing channels."""
+        nan = math.nan
+
         def f(x):
-            return math.nan if x is None else float(x)
+            if x is None:
+                return nan
+            x = float(x)
+            return x if x - x == 0.0 else nan  # x - x is 0.0 exactly when x is finite
         w = self.wheel_speed
         if w is None:
-            ws = [math.nan] * 4
+            ws = [nan] * 4
         else:
             if len(w) != 4:
                 raise ValueError(f"wheel_speed needs 4 entries (FL, FR, RL, RR), got {len(w)}")
             ws = [f(x) for x in w]
-        z = np.array([f(self.gyro_r), f(self.ax), f(self.ay), *ws])
-        z[~np.isfinite(z)] = math.nan
-        return z
+        return np.array([f(self.gyro_r), f(self.ax), f(self.ay), *ws])
 
 
 @dataclass(frozen=True)
@@ -244,28 +259,102 @@ class UkfEstimate:
     wheel_age: float = math.inf
 
 
+# ---------------------------------------------------------------- numpy kernels without their wrappers
+# np.linalg.cholesky / inv spend most of a 7x7 call in Python checks and
+# wrapping around one LAPACK gufunc. These call the same gufunc (so the
+# results are bit for bit the same); a failed call comes back NaN-filled and
+# is redone through numpy's public function, which raises its LinAlgError.
+try:
+    from numpy.linalg import _umath_linalg as _ula
+
+    _cholesky_lo, _inv_gufunc = _ula.cholesky_lo, _ula.inv
+except (ImportError, AttributeError):  # pragma: no cover - other numpy layouts
+    _cholesky_lo = _inv_gufunc = None
+try:
+    from numpy._core.umath import clip as _uclip  # what np.clip calls for float arrays
+except ImportError:  # pragma: no cover - numpy < 2
+    _uclip = np.clip
+
+_add_reduce = np.add.reduce  # what ndarray.sum calls
+
+
+def _chol_lower(M: np.ndarray) -> np.ndarray:
+    """np.linalg.cholesky(M) for a float64 (n, n) matrix."""
+    if _cholesky_lo is None:  # pragma: no cover
+        return np.linalg.cholesky(M)
+    with np.errstate(invalid="ignore", over="ignore", divide="ignore", under="ignore"):
+        L = _cholesky_lo(M, signature="d->d")
+    if L[-1, -1] != L[-1, -1]:  # failed (numpy fills the factor with NaN) or NaN input:
+        return np.linalg.cholesky(M)  # numpy's own LinAlgError / result
+    return L
+
+
+def _inv(M: np.ndarray) -> np.ndarray:
+    """np.linalg.inv(M) for a float64 (n, n) matrix."""
+    if _inv_gufunc is None:  # pragma: no cover
+        return np.linalg.inv(M)
+    with np.errstate(invalid="ignore", over="ignore", divide="ignore", under="ignore"):
+        A = _inv_gufunc(M, signature="d->d")
+    if A[0, 0] != A[0, 0]:  # singular (NaN-filled) or NaN input:
+        return np.linalg.inv(M)  # numpy's own LinAlgError / result
+    return A
+
+
 # ---------------------------------------------------------------- filterpy subclasses
 class _VectorMerwePoints(MerweScaledSigmaPoints):
     """filterpy's Merwe points with the per-row Python loop replaced by one vstack.
 
     Same points in the same order (X_0 = x, X_k = x + U_k, X_n+k = x - U_k).
+    The square root of the last covariance factored through `prime` is kept:
+    SideslipUKF checks the posterior's definiteness by factoring exactly the
+    matrix the next predict draws its sigma points from, so that predict
+    reuses the factor instead of computing it again.
     """
+
+    def __init__(self, *a, **kw):
+        super().__init__(*a, **kw)
+        n = self.n
+        lambda_ = self.alpha ** 2 * (n + self.kappa) - n
+        self._scale = lambda_ + n       # the same float filterpy multiplies P by
+        self._key: Optional[bytes] = None
+        self._U: Optional[np.ndarray] = None
+
+    def prime(self, P: np.ndarray) -> np.ndarray:
+        """Strict square root of scale * P (LinAlgError if not positive definite), remembered for P."""
+        U = _chol_lower(self._scale * P).T
+        self._key, self._U = P.tobytes(), U
+        return U
 
     def sigma_points(self, x, P):
         n = self.n
         x = np.asarray(x, dtype=float).reshape(n)
-        lambda_ = self.alpha ** 2 * (n + self.kappa) - n
-        U = self.sqrt((lambda_ + n) * np.atleast_2d(P))
-        return np.vstack((x, x + U, x - U))
+        P = np.atleast_2d(P)
+        if self._key is not None and P.dtype == np.float64 and P.tobytes() == self._key:
+            U = self._U
+        else:
+            U = self.sqrt(self._scale * P)
+        # = np.vstack((x, x + U, x - U)) without vstack's Python layer. Keep concatenate: it also
+        # picks the result's memory order (Fortran here, U being a transposed factor), and that
+        # order decides the BLAS path of the unscented transform's dot products, i.e. their bits.
+        return np.concatenate((x[np.newaxis, :], x + U, x - U), axis=0)
 
 
 class _BatchedUKF(UnscentedKalmanFilter):
     """filterpy's UKF with fx(sigmas, dt) and hx(sigmas) taking the whole (2n+1, n) sigma matrix.
 
-    Only the two Python loops over sigma points (compute_process_sigmas and
-    the hx loop in update) and the cross-variance loop are replaced; the
-    sigma points, weights, unscented transform and gain are filterpy's.
+    The two Python loops over sigma points (compute_process_sigmas and the hx
+    loop in update) and the cross-variance loop are replaced; the sigma
+    points and weights are filterpy's, and predict, update and the unscented
+    transform are filterpy 2.0.0's, operation for operation (same numpy
+    calls on the same operands, so the same bits), with the per-call
+    overhead taken out: diag(Wc) built once, inv on the gufunc, the
+    measurement residual of the transform reused for the cross variance.
     """
+
+    def __init__(self, *a, **kw):
+        super().__init__(*a, **kw)
+        self._diag_wc = np.diag(self.Wc)
+        self._wc_col = self.Wc[:, None]
 
     def compute_process_sigmas(self, dt, fx=None, **fx_args):
         if fx is None:
@@ -274,7 +363,26 @@ class _BatchedUKF(UnscentedKalmanFilter):
         self.sigmas_f = fx(sigmas, dt, **fx_args)
 
     def cross_variance(self, x, z, sigmas_f, sigmas_h):
-        return ((sigmas_f - x) * self.Wc[:, None]).T @ (sigmas_h - z)
+        return ((sigmas_f - x) * self._wc_col).T @ (sigmas_h - z)
+
+    def _ut(self, sigmas, noise_cov):
+        """filterpy's unscented_transform (mean_fn None, residual np.subtract); also returns the residuals."""
+        x = np.dot(self.Wm, sigmas)
+        y = sigmas - x[np.newaxis, :]
+        P = np.dot(y.T, np.dot(self._diag_wc, y))
+        P += noise_cov
+        return x, P, y
+
+    def predict(self, dt=None, UT=None, fx=None, **fx_args):
+        if UT is not None or self.x_mean is not None or self.residual_x is not np.subtract:
+            return super().predict(dt, UT, fx, **fx_args)
+        if dt is None:
+            dt = self._dt
+        self.compute_process_sigmas(dt, fx, **fx_args)
+        self.x, self.P, _ = self._ut(self.sigmas_f, self.Q)
+        self.sigmas_f = self.points_fn.sigma_points(self.x, self.P)
+        self.x_prior = np.copy(self.x)
+        self.P_prior = np.copy(self.P)
 
     def update(self, z, R=None, UT=None, hx=None, **hx_args):
         # filterpy 2.0.0's update, with hx applied to all sigma points at once.
@@ -285,16 +393,20 @@ class _BatchedUKF(UnscentedKalmanFilter):
             return
         if hx is None:
             hx = self.hx
-        if UT is None:
-            UT = unscented_transform
         if R is None:
             R = self.R
         elif np.isscalar(R):
             R = np.eye(self._dim_z) * R
         self.sigmas_h = np.atleast_2d(hx(self.sigmas_f, **hx_args))
-        zp, self.S = UT(self.sigmas_h, self.Wm, self.Wc, R, self.z_mean, self.residual_z)
-        self.SI = self.inv(self.S)
-        Pxz = self.cross_variance(self.x, zp, self.sigmas_f, self.sigmas_h)
+        if UT is None and self.z_mean is None and self.residual_z is np.subtract:
+            zp, self.S, dz = self._ut(self.sigmas_h, R)
+            # cross_variance(x, zp, sigmas_f, sigmas_h) with its sigmas_h - zp already at hand
+            Pxz = ((self.sigmas_f - self.x) * self._wc_col).T @ dz
+        else:
+            zp, self.S = (UT or unscented_transform)(self.sigmas_h, self.Wm, self.Wc, R, self.z_mean,
+                                                     self.residual_z)
+            Pxz = self.cross_variance(self.x, zp, self.sigmas_f, self.sigmas_h)
+        self.SI = _inv(self.S) if self.inv is np.linalg.inv else self.inv(self.S)
         self.K = Pxz @ self.SI
         self.y = self.residual_z(z, zp)
         self.x = self.state_add(self.x, self.K @ self.y)
@@ -331,13 +443,17 @@ class SideslipUKF:
         t = self.t
         self._xi = np.array([xy[0] for xy in params.wheel_xy])
         self._yi = np.array([xy[1] for xy in params.wheel_xy])
+        self._yi_list = self._yi.tolist()
         self._Rdiag = np.array([t.r_gyro, t.r_accel_x, t.r_accel_y] + [t.r_wheel] * 4) ** 2
+        self._R_of_mask: dict[bytes, np.ndarray] = {}
         qc = [t.q_u, t.q_v, t.q_r, t.q_gyro_bias, t.q_accel_bias, t.q_accel_bias]
         self._qc = np.array(qc)
         p0 = [t.p0_u, t.p0_v, t.p0_r, t.p0_gyro_bias, t.p0_accel_bias, t.p0_accel_bias]
         if self.grip:
             p0.append(t.p0_grip)
         self._P0 = np.diag(np.array(p0) ** 2)
+        self._bind_model()
+        self._wheel_u_of = None
         self._sqrt_repaired = False
         points = (_VectorMerwePoints if batched else MerweScaledSigmaPoints)(
             self.n, alpha=t.alpha, beta=t.beta, kappa=t.kappa, sqrt_method=self._sqrt)
@@ -350,6 +466,19 @@ class SideslipUKF:
         self._spread = math.sqrt(self.n + t.alpha ** 2 * (self.n + t.kappa) - self.n)
         self._nsub = 1
         self.reset()
+
+    def _bind_model(self) -> None:
+        """Constants of the filter's model, computed once by the expressions model.py evaluates per call."""
+        p = self.pm
+        fmax = p.mu * p.Fz
+        self._m_fmax2 = fmax * fmax
+        self._m_fxlo, self._m_fxhi = -p.eta * fmax, p.eta * fmax
+        self._m_fxmax = p.eta * fmax
+        self._m_negca = -p.C_alpha
+        self._m_wheels = tuple(p.wheel_xy)
+        self._m_div = np.array([[p.m], [p.m], [p.Iz]])  # divisors of the summed Fx, Fy, Mz rows
+        # _substeps: the parameter-only factor of its Gershgorin bound
+        self._lam_geom = 1.0 / p.m + max(p.lf, p.lr) ** 2 / p.Iz
 
     # ------------------------------------------------------------ state handling
     def reset(self, u0: float = 0.0, v0: float = 0.0, r0: float = 0.0) -> None:
@@ -385,7 +514,7 @@ class SideslipUKF:
         eigenvalues clipped at eig_floor, and cov_repaired is flagged.
         """
         try:
-            return np.linalg.cholesky(M).T
+            return _chol_lower(M).T
         except LinAlgError:
             self._sqrt_repaired = True
             w, V = eigh(0.5 * (M + M.T), check_finite=False)
@@ -408,26 +537,46 @@ class SideslipUKF:
         makes the biases observable in straight running and at rest, where
         the model is exact.
         """
+        return np.array(self._psd(float(x[IU]), float(x[IV]), float(x[IR]),
+                                  float(x[IK]) if self.grip else 1.0, [float(ti) for ti in tau]))
+
+    def _psd(self, u: float, v: float, r: float, k: float, tau: list) -> tuple[float, float, float]:
+        """process_psd on floats: model.tire_forces written out, the same operations in the same order."""
         t, p = self.t, self.pm
-        k = min(max(float(x[IK]), t.grip_min), t.grip_max) if self.grip else 1.0
-        fx, fy = model.tire_forces(p, float(x[IU]), float(x[IV]), float(x[IR]), [ti / k for ti in tau])
+        if self.grip:
+            k = min(max(k, t.grip_min), t.grip_max)
+        else:
+            k = 1.0
+        fmax2, fxmax, negca, veps, rw = self._m_fmax2, self._m_fxmax, self._m_negca, p.v_eps, p.Rw
+        atan2, sqrt = math.atan2, math.sqrt
         sfx = sfy = mzx = mzy = 0.0
-        for i, (xi, yi) in enumerate(p.wheel_xy):
-            sfx += abs(fx[i])
-            sfy += abs(fy[i])
-            mzx += abs(yi * fx[i])
-            mzy += abs(xi * fy[i])
+        for i, (xi, yi) in enumerate(self._m_wheels):
+            ui = u - r * yi
+            vi = v + r * xi
+            alpha = atan2(vi, max(abs(ui), veps))
+            fx = tau[i] / k / rw
+            fx = fxmax if fx > fxmax else (-fxmax if fx < -fxmax else fx)
+            cap = sqrt(max(fmax2 - fx * fx, 0.0))
+            fy = negca * alpha
+            fy = cap if fy > cap else (-cap if fy < -cap else fy)
+            sfx += abs(fx)
+            sfy += abs(fy)
+            mzx += abs(yi * fx)
+            mzy += abs(xi * fy)
         c = 2.0 * t.force_error_time * k * k
         ey, ex = t.force_error, t.torque_error
-        return np.array([
+        return (
             t.q_u + c * (ex * sfx / p.m) ** 2,
             t.q_v + c * (ey * sfy / p.m) ** 2,
             t.q_r + c * ((ey * mzy) ** 2 + (ex * mzx) ** 2) / p.Iz ** 2,
-        ])
+        )
 
     def _Q(self, dt: float, tau: np.ndarray) -> np.ndarray:
+        x = self.kf.x.tolist()
+        psd = self._psd(x[IU], x[IV], x[IR], x[IK] if self.grip else 1.0, tau.tolist())
         q = np.empty(self.n)
-        q[:3] = self.process_psd(self.kf.x, tau) * dt
+        q[:3] = psd
+        q[:3] *= dt
         q[3:6] = self._qc[3:6] * dt
         if self.grip:
             q[IK] = self.t.grip_std ** 2 * (1.0 - math.exp(-2.0 * dt / self.t.grip_tau))
@@ -440,26 +589,31 @@ class SideslipUKF:
         eig_floor and rebuild (flag cov_repaired); if the state or covariance is
         non-finite or the state is physically absurd, reset to the prior around
         the last wheel-speed u (flag reset).
+
+        The definiteness check factors the matrix the next predict draws its
+        sigma points from, (n + lambda) P, and leaves the factor with the
+        sigma-point generator (see _VectorMerwePoints.prime).
         """
         kf = self.kf
         P = 0.5 * (kf.P + kf.P.T)
         x = kf.x
         t = self.t
-        if (not np.all(np.isfinite(x)) or not np.all(np.isfinite(P))
+        if (not np.isfinite(x).all() or not np.isfinite(P).all()
                 or abs(x[IU]) > t.max_abs_speed or abs(x[IV]) > t.max_abs_speed
                 or abs(x[IR]) > t.max_abs_yaw):
             self._reset_keep_io(flags)
             return
+        check = self.kf.points_fn.prime if self.batched else _chol_lower
         try:
             if check_pd:
-                np.linalg.cholesky(P)
+                check(P)
         except LinAlgError:
             w, V = eigh(P, check_finite=False)
             P = (V * np.maximum(w, t.eig_floor)) @ V.T
             P = 0.5 * (P + P.T)
             flags.add("cov_repaired")
             try:
-                np.linalg.cholesky(P)
+                check(P)
             except LinAlgError:
                 P = self._P0.copy()
                 flags.add("reset")
@@ -467,7 +621,7 @@ class SideslipUKF:
 
     def _reset_keep_io(self, flags: set[str]) -> None:
         tau = self._tau
-        u0 = getattr(self, "_last_wheel_u", 0.0)
+        u0 = self._last_wheel_u
         ages = (self._imu_age, self._wheel_age)
         self.reset(u0=u0)
         self._tau = tau
@@ -476,7 +630,11 @@ class SideslipUKF:
 
     # ------------------------------------------------------------ model (batched)
     def _uvr_dot_batch(self, u, v, r, k, tau):
-        """(du, dv, dr, ax, ay) for N states; k is the grip scale (array) or None."""
+        """(du, dv, dr, ax, ay) for N states; k is the grip scale (array) or None.
+
+        The reference form on model.body_accel_batch; the filter runs
+        _uvr_dot_rows, which gives the same bits with a third of the numpy calls.
+        """
         N = u.shape[0]
         if k is None:
             return model.body_accel_batch(self.pm, u, v, r, np.broadcast_to(tau, (N, 4)))
@@ -484,6 +642,39 @@ class SideslipUKF:
         ax = k * ax
         ay = k * ay
         return ax + v * r, ay - u * r, k * dr, ax, ay
+
+    def _forces_rows(self, u, v, r, tau, rows: int):
+        """model.tire_forces_batch into one (rows, N, 4) array [Fx, Fy, (Fy x_i - Fx y_i)], plus u - r y_i (N, 4).
+
+        Stacked so that one add.reduce and one divide give (ax, ay, dr)
+        before the grip scale; each element is computed by exactly the
+        ufuncs of model.tire_forces_batch / body_accel_batch, in their order.
+        """
+        p = self.pm
+        F = np.empty((rows, u.shape[0], 4))
+        u = u[:, None]
+        r = r[:, None]
+        ui = u - r * self._yi
+        vi = v[:, None] + r * self._xi
+        alpha = np.arctan2(vi, np.maximum(np.abs(ui), p.v_eps))
+        Fx = _uclip(tau / p.Rw, self._m_fxlo, self._m_fxhi, out=F[0])
+        cap = np.sqrt(np.maximum(self._m_fmax2 - Fx * Fx, 0.0))
+        Fy = _uclip(self._m_negca * alpha, -cap, cap, out=F[1])
+        if rows == 3:
+            np.subtract(Fy * self._xi, Fx * self._yi, out=F[2])
+        return F, ui
+
+    def _uvr_dot_rows(self, u, v, r, k, tau):
+        """(3, N) [du, dv, dr] of _uvr_dot_batch: same values, fewer numpy calls."""
+        tau_n = np.broadcast_to(tau, (u.shape[0], 4)) if k is None else tau[None, :] / k[:, None]
+        F, _ = self._forces_rows(u, v, r, tau_n, 3)
+        D = _add_reduce(F, 2)
+        D /= self._m_div              # [sum Fx / m, sum Fy / m, Mz / Iz]
+        if k is not None:
+            D *= k                    # [k ax, k ay, k dr]
+        D[0] += v * r                 # du = ax + v r
+        D[1] -= u * r                 # dv = ay - u r
+        return D
 
     def _integrate(self, f, u, v, r, k, tau, dt: float, nsub: int):
         """Integrate (u, v, r) over dt in nsub equal steps of the tuned scheme.
@@ -524,26 +715,37 @@ class SideslipUKF:
         each coordinate). Steps are chosen so h * lambda <= stiff_z. At speed
         this is one step per 5 ms; at a standstill a few.
         """
-        t, p, x, P = self.t, self.pm, self.kf.x, self.kf.P
+        t, p = self.t, self.pm
+        x = self.kf.x.tolist()
+        d = self.kf.P.diagonal().tolist()
         c = self._spread
-        su = c * math.sqrt(max(P[IU, IU], 0.0))
-        sr = c * math.sqrt(max(P[IR, IR], 0.0))
-        s_min = min(abs(x[IU] - x[IR] * y) - su - sr * abs(y) for y in self._yi)
+        su = c * math.sqrt(max(d[IU], 0.0))
+        sr = c * math.sqrt(max(d[IR], 0.0))
+        xu, xr = x[IU], x[IR]
+        s_min = min(abs(xu - xr * y) - su - sr * abs(y) for y in self._yi_list)
         if not math.isfinite(s_min):
             return t.max_substeps
         s_min = max(s_min, p.v_eps)
         k = 1.0
         if self.grip:
-            k = min(x[IK] + c * math.sqrt(max(P[IK, IK], 0.0)), t.grip_max)
-        lam = 4.0 * k * p.C_alpha * (1.0 / p.m + max(p.lf, p.lr) ** 2 / p.Iz) / s_min
+            k = min(x[IK] + c * math.sqrt(max(d[IK], 0.0)), t.grip_max)
+        lam = 4.0 * k * p.C_alpha * self._lam_geom / s_min
         n = max(math.ceil(dt / t.max_substep - 1e-9), math.ceil(dt * lam / t.stiff_z - 1e-9), 1)
         return min(n, t.max_substeps)
 
     def _fx_batch(self, X: np.ndarray, dt: float, tau: np.ndarray, nsub: int) -> np.ndarray:
         X = np.array(X, dtype=float, copy=True)
         k = np.minimum(np.maximum(X[:, IK], self.t.grip_min), self.t.grip_max) if self.grip else None
-        X[:, IU], X[:, IV], X[:, IR] = self._integrate(
-            self._uvr_dot_batch, X[:, IU], X[:, IV], X[:, IR], k, tau, dt, nsub)
+        if self.t.scheme == "euler":
+            # _integrate's Euler loop on the stacked (u, v, r) rows: u + h du, v + h dv, r + h dr at once
+            h = dt / nsub
+            S = X[:, IU:IR + 1].T
+            for _ in range(nsub):
+                S = S + h * self._uvr_dot_rows(S[0], S[1], S[2], k, tau)
+            X[:, IU:IR + 1] = S.T
+        else:
+            X[:, IU], X[:, IV], X[:, IR] = self._integrate(
+                self._uvr_dot_rows, X[:, IU], X[:, IV], X[:, IR], k, tau, dt, nsub)
         if self.grip:
             X[:, IK] = 1.0 + (X[:, IK] - 1.0) * math.exp(-dt / self.t.grip_tau)
         return X
@@ -554,11 +756,17 @@ class SideslipUKF:
         Z[:, 0] = r + X[:, IBG]
         if mask[1] or mask[2]:
             k = np.minimum(np.maximum(X[:, IK], self.t.grip_min), self.t.grip_max) if self.grip else None
-            _, _, _, ax, ay = self._uvr_dot_batch(u, v, r, k, tau)
-            Z[:, 1] = ax + X[:, IBX]
-            Z[:, 2] = ay + X[:, IBY]
-        Z[:, 3:] = (u[:, None] - r[:, None] * self._yi[None, :]) / self.p.Rw
-        return Z[:, mask]
+            tau_n = np.broadcast_to(tau, (u.shape[0], 4)) if k is None else tau[None, :] / k[:, None]
+            F, ui = self._forces_rows(u, v, r, tau_n, 2)
+            A = _add_reduce(F, 2)
+            A /= self.pm.m            # [ax, ay] before the grip scale
+            if k is not None:
+                A *= k
+            Z[:, 1:3] = A.T + X[:, IBX:IBY + 1]
+            Z[:, 3:] = ui / self.p.Rw  # ui = u - r y_i, the wheel speeds' numerator
+        else:
+            Z[:, 3:] = (u[:, None] - r[:, None] * self._yi[None, :]) / self.p.Rw
+        return Z[:, mask]  # (its memory layout, F order, decides the BLAS path below: keep it)
 
     # ------------------------------------------------------------ model (per point, filterpy stock path)
     def _uvr_dot_point(self, u, v, r, k, tau):
@@ -610,19 +818,20 @@ class SideslipUKF:
             tau = np.where(bad, self._tau, tau)
             flags.add("tau_missing")
         self._tau = tau
-        if not (np.all(np.isfinite(self.kf.x)) and np.all(np.isfinite(self.kf.P))):
+        kf = self.kf
+        if not (np.isfinite(kf.x).all() and np.isfinite(kf.P).all()):
             self._condition(flags)          # someone left a NaN in the state: reset first
-        self.kf.Q = self._Q(dt, tau)
+        kf.Q = self._Q(dt, tau)
         self._sqrt_repaired = False
         self._nsub = self._substeps(dt)
-        self.kf.predict(dt=dt, tau=tau, nsub=self._nsub)
+        kf.predict(dt=dt, tau=tau, nsub=self._nsub)
         # filterpy has just drawn sigma points from the prior, i.e. Cholesky-
         # factored it: P is positive definite unless _sqrt had to repair.
         self._condition(flags, check_pd=self._sqrt_repaired)
         if self._sqrt_repaired:
             flags.add("cov_repaired")
-        if flags & {"cov_repaired", "reset"}:
-            self.kf.sigmas_f = self.kf.points_fn.sigma_points(self.kf.x, self.kf.P)
+        if "cov_repaired" in flags or "reset" in flags:
+            kf.sigmas_f = kf.points_fn.sigma_points(kf.x, kf.P)
         self._fresh_sigmas = True
         self._pred_flags = flags
         self._imu_age += dt
@@ -632,6 +841,7 @@ class SideslipUKF:
         """Fuse whichever channels of `meas` are present; absent ones are skipped and flagged."""
         z = meas.vector()
         mask = np.isfinite(z)
+        m = mask.tolist()
         flags: set[str] = set()
         tau = self._tau
         if meas.tau is not None:
@@ -639,51 +849,66 @@ class SideslipUKF:
             if tm.shape != (4,):
                 raise ValueError(f"meas.tau needs 4 torques, got shape {tm.shape}")
             tau = np.where(np.isfinite(tm), tm, self._tau)
-            if not np.all(np.isfinite(tm)):
+            if not np.isfinite(tm).all():
                 flags.add("tau_missing")
-        if not mask[0]:
+        if not m[0]:
             flags.add("gyro_missing")
-        if not (mask[1] and mask[2]):
+        if not (m[1] and m[2]):
             flags.add("accel_missing")
-        if not mask[:3].any():
+        imu = m[0] or m[1] or m[2]
+        if not imu:
             flags.add("imu_missing")
-        nw = int(mask[3:].sum())
+        nw = m[3] + m[4] + m[5] + m[6]
         if nw == 0:
             flags.add("wheels_missing")
         elif nw < 4:
             flags.add("wheels_partial")
-        if not mask.any():
+        if not (imu or nw):
             flags.add("no_measurement")
             self._upd_flags = flags
             self._nis, self._nis_dof = math.nan, 0
             return
+        kf = self.kf
         self._sqrt_repaired = False
         if not self._fresh_sigmas:
             # a second update since the last predict: redraw sigma points from the posterior
-            self.kf.sigmas_f = self.kf.points_fn.sigma_points(self.kf.x, self.kf.P)
+            kf.sigmas_f = kf.points_fn.sigma_points(kf.x, kf.P)
             if self._sqrt_repaired:
                 flags.add("cov_repaired")
-        R = np.diag(self._Rdiag[mask])
-        self.kf.update(z[mask], R=R, mask=mask, tau=tau)
-        y = self.kf.y
-        self._nis = float(y @ self.kf.SI @ y)
-        self._nis_dof = int(mask.sum())
+        key = mask.tobytes()
+        R = self._R_of_mask.get(key)
+        if R is None:
+            R = self._R_of_mask[key] = np.diag(self._Rdiag[mask])
+        full = nw == 4 and m[0] and m[1] and m[2]
+        kf.update(z if full else z[mask], R=R, mask=mask, tau=tau)
+        y = kf.y
+        self._nis = float(y @ kf.SI @ y)
+        self._nis_dof = int(m.count(True))
         self._fresh_sigmas = False
         self._condition(flags)
-        if mask[:3].any():
+        if imu:
             self._imu_age = 0.0
         if nw:
             self._wheel_age = 0.0
-            w = z[3:][mask[3:]]
-            yi = self._yi[mask[3:]]
-            self._last_wheel_u = float(np.mean(w * self.p.Rw + float(self.kf.x[IR]) * yi))
+            self._wheel_u_of = (z, mask, float(kf.x[IR]))  # _last_wheel_u, evaluated only when a reset needs it
         self._upd_flags = flags
+
+    @property
+    def _last_wheel_u(self) -> float:
+        """u from the last fused wheel speeds and the yaw rate after that update (0 before any)."""
+        if self._wheel_u_of is None:
+            return 0.0
+        z, mask, r = self._wheel_u_of
+        w = z[3:][mask[3:]]
+        yi = self._yi[mask[3:]]
+        return float(np.mean(w * self.p.Rw + r * yi))
 
     def estimate(self) -> UkfEstimate:
         """Current estimate; flags are those of the last predict() and the last update()."""
         x, P = self.kf.x, self.kf.P
-        u, v = float(x[IU]), float(x[IV])
-        flags = set(self._pred_flags) | set(self._upd_flags)
+        xs = x.tolist()
+        u, v = xs[IU], xs[IV]
+        flags = self._pred_flags | self._upd_flags
         s2 = u * u + v * v
         if math.sqrt(s2) < self.t.min_speed_beta:
             flags.add("low_speed")
@@ -691,9 +916,9 @@ class SideslipUKF:
         J = np.array([-v / s2, u / s2])
         var = float(J @ P[:2, :2] @ J)
         return UkfEstimate(
-            u=u, v=v, r=float(x[IR]), beta=math.atan2(v, u), beta_std=math.sqrt(max(var, 0.0)),
-            b_gyro=float(x[IBG]), b_ax=float(x[IBX]), b_ay=float(x[IBY]),
-            grip=float(x[IK]) if self.grip else math.nan,
+            u=u, v=v, r=xs[IR], beta=math.atan2(v, u), beta_std=math.sqrt(max(var, 0.0)),
+            b_gyro=xs[IBG], b_ax=xs[IBX], b_ay=xs[IBY],
+            grip=xs[IK] if self.grip else math.nan,
             flags=frozenset(flags), nis=self._nis, nis_dof=self._nis_dof,
             imu_age=self._imu_age, wheel_age=self._wheel_age,
         )
