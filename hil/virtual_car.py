@@ -55,11 +55,19 @@ class VirtualCar:
         self.rx_remote = 0
         self.tx = 0
         self.tx_dropped = 0
+        self.rx_errors = 0  # receive calls that raised (link down)
         self.frozen = False  # fault injection hook (unused by default)
 
     def _drain(self, t: float) -> None:
         for _ in range(10000):
-            m = self.bus.recv(timeout=0.0)
+            try:
+                m = self.bus.recv(timeout=0.0)
+            except (can.CanError, OSError):
+                # SocketCAN: a link that went down (`ip link set vcan0 down`, a bus-off can0) flags every
+                # bound socket with ENETDOWN, raised once by the next recv. The car's controllers do not
+                # crash on that: count it and read again next step (frames simply stop arriving meanwhile).
+                self.rx_errors += 1
+                return
             if m is None:
                 return
             if m.is_error_frame or m.is_extended_id:
