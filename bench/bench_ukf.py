@@ -9,8 +9,18 @@ machine load hits all of them alike:
                   (euler, and rk4 as the naive implementation would be)
   trivial model   filterpy's stock UKF with the same dimensions and a linear
                   fx/hx, i.e. the floor set by filterpy's own bookkeeping
+  shared euler    a cheaper sigma-point propagation (bench only, changes the
+                  numbers): the update reuses the propagated sigma points
+                  instead of redrawing them from the prior, and takes their
+                  a_x, a_y from the model evaluation predict already made at the
+                  start of the interval, so one model evaluation and one
+                  Cholesky per step fewer; the cost is a 5 ms lag in the
+                  predicted a_x, a_y and a sigma spread without Q
   at REV          (with --baseline REV) the shipped configuration of ukf.py at
                   that git revision, checked to give bit-identical estimates
+
+Every filter variant also gets its beta RMSE against the simulated truth
+(after 2.5 s, i.e. in the drift), so a faster variant shows what it costs.
 
 Wall time (perf_counter) includes preemption by other processes; CPU time
 (thread_time) does not, and its minimum approximates the cost on an idle
@@ -35,6 +45,7 @@ from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter
 
 from vehicle_agent import equilibrium, model
 from vehicle_agent.estimation import SideslipUKF, UkfMeasurement, UkfTuning
+from vehicle_agent.estimation import ukf as ukf_mod
 from vehicle_agent.params import SIM
 
 DT = 0.005
@@ -54,13 +65,13 @@ def baseline_ukf(rev: str):
 
 
 def drift_data(n: int, seed: int) -> np.ndarray:
-    """Sensor rows [gyro, ax, ay, w x4, tau x4]: accelerate, pulse, hold the -20 deg drift."""
+    """Sensor rows [gyro, ax, ay, w x4, tau x4, true beta]: accelerate, pulse, hold the -20 deg drift."""
     eq = equilibrium.solve(2.0, math.radians(-20), 2.8)
     diff = np.array([-1.0, 1.0, -1.0, 1.0])
     rng = np.random.default_rng(seed)
     yi = np.array([xy[1] for xy in SIM.wheel_xy])
     x = [0.0] * 10
-    out = np.empty((n, 11))
+    out = np.empty((n, 12))
     for k in range(n):
         t = k * DT
         if t < 2.0:
@@ -72,12 +83,13 @@ def drift_data(n: int, seed: int) -> np.ndarray:
         _, _, _, ax, ay = model.body_accel(SIM, x[3], x[4], x[5], x[6:10])
         out[k, :3] = (x[5] + 0.01, ax + 0.15, ay - 0.1)
         out[k, 3:7] = (x[3] - x[5] * yi) / SIM.Rw
-        out[k, 7:] = x[6:10]
+        out[k, 7:11] = x[6:10]
+        out[k, 11] = math.atan2(x[4], x[3])
         x = model.rk4_step(SIM, x, list(tc), DT)
     out[:, 0] += rng.normal(0, 0.0035, n)
     out[:, 1:3] += rng.normal(0, 0.15, (n, 2))
     out[:, 3:7] += rng.normal(0, 0.4, (n, 4))
-    out[:, 7:] += rng.normal(0, 0.005, (n, 4))
+    out[:, 7:11] += rng.normal(0, 0.005, (n, 4))
     return out
 
 
@@ -95,10 +107,59 @@ class Trivial:
         self.kf.predict()
 
 
+class _NoRedrawKF(ukf_mod._BatchedUKF):
+    """predict without filterpy's closing redraw: the update gets the propagated sigma points."""
+
+    def predict(self, dt=None, UT=None, fx=None, **fx_args):
+        self.compute_process_sigmas(self._dt if dt is None else dt, fx, **fx_args)
+        self.x, self.P, _ = self._ut(self.sigmas_f, self.Q)
+        self.x_prior = self.x.copy()
+        self.P_prior = self.P.copy()
+
+
+class SharedPropagationUKF(SideslipUKF):
+    """The 'shared euler' variant (see the module docstring); changes the estimates, bench only."""
+
+    def __init__(self, *a, **kw):
+        super().__init__(*a, **kw)
+        self.kf = _NoRedrawKF(dim_x=self.n, dim_z=ukf_mod.DIM_Z, dt=self.dt, hx=self._hx_batch,
+                              fx=self._fx_batch, points=self.kf.points_fn)
+        self._acc, self._acc_of = None, None
+        self.reset()
+
+    def _uvr_dot_rows(self, u, v, r, k, tau):
+        tau_n = np.broadcast_to(tau, (u.shape[0], 4)) if k is None else tau[None, :] / k[:, None]
+        F, _ = self._forces_rows(u, v, r, tau_n, 3)
+        D = ukf_mod._add_reduce(F, 2)
+        D /= self._m_div
+        if k is not None:
+            D *= k
+        self._acc = D[:2].copy()            # a_x, a_y at the start of the (last) substep
+        D[0] += v * r
+        D[1] -= u * r
+        return D
+
+    def _fx_batch(self, X, dt, tau, nsub):
+        X = super()._fx_batch(X, dt, tau, nsub)
+        self._acc_of = X                    # the sigma set those accelerations belong to
+        return X
+
+    def _hx_batch(self, X, mask, tau):
+        if X is not self._acc_of or not (mask[1] or mask[2]):
+            return super()._hx_batch(X, mask, tau)
+        Z = np.empty((X.shape[0], ukf_mod.DIM_Z))
+        Z[:, 0] = X[:, ukf_mod.IR] + X[:, ukf_mod.IBG]
+        Z[:, 1:3] = self._acc.T + X[:, ukf_mod.IBX:ukf_mod.IBY + 1]
+        Z[:, 3:] = (X[:, ukf_mod.IU][:, None] - X[:, ukf_mod.IR][:, None] * self._yi[None, :]) / self.p.Rw
+        return Z[:, mask]
+
+
 class Real:
-    def __init__(self, batched: bool, scheme: str, mod=None):
+    def __init__(self, batched: bool, scheme: str, mod=None, cls=None):
         self.m = mod
-        if mod is None:
+        if cls is not None:
+            self.f = cls(SIM, UkfTuning.default().with_(scheme=scheme), DT, batched=batched)
+        elif mod is None:
             self.f = SideslipUKF(SIM, UkfTuning.default().with_(scheme=scheme), DT, batched=batched)
         else:
             self.f = mod.SideslipUKF(SIM, mod.UkfTuning.default().with_(scheme=scheme), DT, batched=batched)
@@ -126,6 +187,7 @@ def main(argv=None) -> int:
         "batched euler (shipped)": Real(True, "euler"),
         "batched rk2": Real(True, "rk2"),
         "batched rk4": Real(True, "rk4"),
+        "shared euler (cheaper, approximate)": Real(True, "euler", cls=SharedPropagationUKF),
         "per-point euler (filterpy loop)": Real(False, "euler"),
         "per-point rk4 (filterpy loop)": Real(False, "rk4"),
         "trivial model (filterpy floor)": Trivial(),
@@ -151,14 +213,19 @@ def main(argv=None) -> int:
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"{a.steps} steps per variant, interleaved; load average {load:.2f} on {os.cpu_count()} cpus; "
           f"gc {'off' if a.no_gc else 'on'}")
-    hdr = (f"{'variant':34s} {'wall med':>9s} {'wall p99':>9s} {'wall max':>9s} "
-           f"{'cpu min':>8s} {'cpu med':>8s} {'cpu p99':>8s}  [us]")
+    hdr = (f"{'variant':36s} {'wall med':>9s} {'wall p99':>9s} {'wall max':>9s} "
+           f"{'cpu min':>8s} {'cpu med':>8s} {'cpu p99':>8s}  [us]  beta RMSE [deg]")
     print(hdr)
     print("-" * len(hdr))
-    for name in variants:
+    drift = np.arange(a.steps) * DT > 2.5
+    for name, v in variants.items():
         w, c = wall[name], cpu[name]
-        print(f"{name:34s} {np.median(w):9.0f} {np.percentile(w, 99):9.0f} {w.max():9.0f} "
-              f"{c.min():8.0f} {np.median(c):8.0f} {np.percentile(c, 99):8.0f}")
+        rmse = ""
+        if isinstance(v, Real) and drift.any():
+            beta = np.array([o[3] for o in v.out])
+            rmse = f"{math.degrees(float(np.sqrt(np.mean((beta - data[:, 11])[drift] ** 2)))):8.3f}"
+        print(f"{name:36s} {np.median(w):9.0f} {np.percentile(w, 99):9.0f} {w.max():9.0f} "
+              f"{c.min():8.0f} {np.median(c):8.0f} {np.percentile(c, 99):8.0f}  {rmse}")
     if a.baseline:
         old = variants[f"batched euler at {a.baseline}"]
         same = old.out == variants["batched euler (shipped)"].out
