@@ -230,7 +230,6 @@ class McapLogWriter:
         if log_time < 0:
             raise McapLogError(f"{topic}: log_time_ns must be >= 0, got {log_time}")
         pub = log_time if publish_time_ns is None else int(publish_time_ns)
-        seq = sequence & 0xFFFFFFFF
         with self._lock:
             if self._closed or self._error is not None:
                 self._check_open()
@@ -243,9 +242,9 @@ class McapLogWriter:
                 self._chunk_opened = self._now()
             try:
                 if self._fast is not None:
-                    self._append(entry[0], log_time, data, pub, seq)
+                    self._append(entry[0], log_time, data, pub, sequence & 0xFFFFFFFF)
                 else:
-                    self._w.add_message(entry[0], log_time, data, pub, seq)
+                    self._w.add_message(entry[0], log_time, data, pub, sequence & 0xFFFFFFFF)
             except Exception as e:  # pragma: no cover - I/O failure
                 self._error = e
                 raise
