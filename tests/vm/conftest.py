@@ -12,6 +12,7 @@ import dataclasses
 import importlib.util
 import os
 import sys
+import time
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
@@ -80,6 +81,31 @@ class TierRun:
     command: list[str]
     budget_s: float
     error: str | None = None  # why there is no result, naming what is missing
+    setup_s: float = 0.0  # host tools + kernel + virtme-ng (a cold cache downloads the kernel here)
+    host: str = ""  # what else the host did meanwhile (load, CPU steal): the guest's timing depends on it
+
+
+def host_cpu_sample() -> tuple[float, float, float]:
+    """(monotonic s, busy CPU s, stolen CPU s) from /proc/stat, summed over CPUs."""
+    try:
+        f = [int(x) for x in Path("/proc/stat").read_text().splitlines()[0].split()[1:]]
+    except (OSError, ValueError, IndexError):
+        return time.monotonic(), float("nan"), float("nan")
+    hz = os.sysconf("SC_CLK_TCK")
+    busy = sum(f[:3]) + sum(f[5:7])  # user nice system irq softirq
+    steal = f[7] if len(f) > 7 else 0
+    return time.monotonic(), busy / hz, steal / hz
+
+
+def host_note(a: tuple[float, float, float], b: tuple[float, float, float]) -> str:
+    wall = b[0] - a[0]
+    try:
+        load = Path("/proc/loadavg").read_text().split()[:3]
+    except OSError:
+        load = ["?"]
+    return (f"host during the run: {os.cpu_count()} CPUs busy {(b[1] - a[1]) / max(wall, 1e-9):.2f} of them "
+            f"(qemu and everything else), CPU steal {(b[2] - a[2]) / max(wall, 1e-9) * 100:.1f} %, "
+            f"load average now {' '.join(load)}")
 
 
 @pytest.fixture(scope="session")
@@ -106,13 +132,18 @@ def vcan_tier() -> TierRun:
         "python", "-m", "pytest", "-m", "vcan", "-p", "no:cacheprovider", "-p", "no:hypothesispytest",
         "-v", "-s", "-rfEs", f"--junitxml={junit}", *paths,
     ]
+    t0 = time.monotonic()
     try:
         kernel = vmctl.ensure_kernel()
         vmctl.ensure_virtme()
     except vmctl.VmSetupError as exc:
         return TierRun(None, None, command, budget_s, error=f"VM tier cannot start: {exc}")
+    setup_s = time.monotonic() - t0
+    before = host_cpu_sample()
     try:
         result = vmctl.run_in_vm(command, budget_s, rwdir, kernel=kernel, cwd=REPO)
     except vmctl.VmError as exc:
-        return TierRun(None, None, command, budget_s, error=f"VM tier returned no result: {exc}")
-    return TierRun(result, parse_junit(junit), command, budget_s)
+        return TierRun(None, None, command, budget_s, error=f"VM tier returned no result: {exc}",
+                       setup_s=setup_s, host=host_note(before, host_cpu_sample()))
+    return TierRun(result, parse_junit(junit), command, budget_s, setup_s=setup_s,
+                   host=host_note(before, host_cpu_sample()))

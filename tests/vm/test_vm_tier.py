@@ -22,10 +22,11 @@ def _tail(text: str, lines: int = GUEST_TAIL_LINES) -> str:
 
 def test_vcan_tier_passes_in_vm(vcan_tier) -> None:
     if vcan_tier.error is not None:
-        pytest.fail(vcan_tier.error, pytrace=False)
+        pytest.fail(vcan_tier.error + (f"\n{vcan_tier.host}" if vcan_tier.host else ""), pytrace=False)
     res, junit = vcan_tier.result, vcan_tier.junit
     where = f"(guest files in {res.rwdir}; command: {' '.join(vcan_tier.command)})"
-    print(f"VM tier: boot {res.boot_s:.1f} s, total {res.total_s:.1f} s, guest rc {res.returncode} {where}")
+    print(f"VM tier: setup {vcan_tier.setup_s:.1f} s, boot {res.boot_s:.1f} s, total {res.total_s:.1f} s, "
+          f"guest rc {res.returncode} {where}\n{vcan_tier.host}")
     if junit is not None:
         for case, outcome in junit.cases:
             print(f"  guest {outcome:8s} {case}")

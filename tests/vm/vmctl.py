@@ -33,6 +33,9 @@ Environment knobs (all optional):
                             then lands in <rwdir>/console.log)
     DRIFT_HIL_VM_FAST_FS    0 = do not re-mount the Python install, venv and
                             repo with 9p cache=loose in the guest (default 1)
+    DRIFT_HIL_VM_TSC        0 = keep the guest kernel's own clocksource choice
+                            under software emulation (default 1: tsc=reliable
+                            clocksource=tsc; the HPET it picks is slow to read)
 """
 
 from __future__ import annotations
@@ -416,6 +419,7 @@ ip link set up vcan0 || fail "ip link set up vcan0"
 export PATH={venv_bin}:/usr/local/sbin:/usr/sbin:/sbin:$PATH
 export VIRTUAL_ENV={venv}
 export DRIFT_HIL_IN_VM=1
+export DRIFT_HIL_VM_RWDIR="$RW"
 export PYTHONDONTWRITEBYTECODE=1
 export HOME=/tmp
 export HYPOTHESIS_STORAGE_DIRECTORY=/tmp/hypothesis
@@ -554,6 +558,12 @@ def run_in_vm(
         cmd[-2:-2] = [f"--qemu-opts={virtfs}"]  # vng wants --qemu-opts last before --exec
     if not kvm_usable():
         cmd.insert(1, "--disable-kvm")
+        if os.environ.get("DRIFT_HIL_VM_TSC", "1") != "0":
+            # Under TCG the kernel marks the TSC unstable ("TSCs unsynchronized") and falls back to the
+            # HPET, an emulated MMIO read on every clock read: time.monotonic() cost ~20-40 us and the
+            # vehicle-agent/hil plant/ground-station processes used ~25% more CPU. The guest is thrown
+            # away after one command, so trust the (host-derived) TSC.
+            cmd[1:1] = ["--append", "tsc=reliable", "--append", "clocksource=tsc"]
     extra = shlex.split(os.environ.get("DRIFT_HIL_VM_VNG_ARGS", ""))
     if extra:
         cmd[1:1] = extra
