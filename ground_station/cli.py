@@ -2,6 +2,8 @@
 from __future__ import annotations
 
 import argparse
+
+from protocol.cli import OneLineParser
 import os
 import signal
 import sys
@@ -42,14 +44,6 @@ channels, sends a heartbeat to the car at 10 Hz, prints a line when the car's
 agent appears or goes away, and prints per-topic lost-message counts (from
 seq gaps) at exit. It stops on SIGINT/SIGTERM or after --duration and always
 finishes the MCAP file."""
-
-
-class _Parser(argparse.ArgumentParser):
-    """One-line usage errors (exit 2), as every drift-hil CLI."""
-
-    def error(self, message: str) -> None:  # type: ignore[override]
-        sys.stderr.write(f"{self.prog}: error: {message} (see --help)\n")
-        raise SystemExit(EXIT_USAGE)
 
 
 def _positive_float(s: str) -> float:
@@ -116,7 +110,7 @@ def _add_zenoh_opts(p: argparse.ArgumentParser, suppress: bool) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="ground-station", description=DESCRIPTION, epilog=EXIT_CODES,
+    p = OneLineParser(prog="ground-station", description=DESCRIPTION, epilog=EXIT_CODES,
                 formatter_class=argparse.RawDescriptionHelpFormatter)
     _add_zenoh_opts(p, suppress=False)
     p.add_argument("--vehicle", type=_vehicle(True), default=None,
