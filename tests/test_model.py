@@ -109,3 +109,42 @@ def test_flat_kernel_matches_reference_functions():
         ref = [x[3] * math.cos(x[2]) - x[4] * math.sin(x[2]), x[3] * math.sin(x[2]) + x[4] * math.cos(x[2]),
                x[5], du, dv, dr] + [model.motor_rate(P, x[6 + i], tc[i]) for i in range(4)]
         np.testing.assert_allclose(d, ref, rtol=1e-12, atol=1e-12)
+
+
+def test_compiled_rk4_is_bit_for_bit_the_interpreted_step():
+    """The plant's compiled step (model_kernel) must reproduce model.rk4_step exactly, saturations included."""
+    from vehicle_agent import model_kernel as mk
+
+    rng = np.random.default_rng(7)
+    for p in (SIM, HARDWARE, SIM.with_(mu=0.72, C_alpha=37.0)):
+        k = mk.consts(p)
+        for _ in range(3000):
+            x = np.concatenate([rng.uniform(-5, 5, 6), rng.uniform(-1.5, 1.5, 4)])
+            if rng.random() < 0.2:
+                x[3] = rng.uniform(-0.1, 0.1)   # below v_eps: the slip-angle floor
+            c = rng.uniform(-2.0, 2.0, 4)       # beyond tau_max: the command clip
+            dt = float(rng.choice([1e-3, 5e-3, 0.05]))
+            ref = model.rk4_step(p, x.tolist(), c.tolist(), dt)
+            xa = x.copy()
+            mk.rk4_inplace(xa, c, dt, k, 1)
+            assert xa.tolist() == ref
+
+
+def test_plant_matches_reference_with_disabled_axes():
+    from hil.plant import Plant
+
+    pl = Plant(SIM)
+    pl.x = [0.0, 0.0, 0.0, 2.0, -0.5, 2.0, 0.3, 0.4, 0.5, 0.6]
+    ref = list(pl.x)
+    pl.enabled = [True, False, True, True]
+    for _ in range(50):
+        pl.step((0.7, 0.7, -0.2, 0.9), 1e-3)
+        r = list(ref)
+        r[7] = 0.0
+        r = model.rk4_step(SIM, r, [0.7, 0.0, -0.2, 0.9], 1e-3)
+        r[7] = 0.0
+        ref = r
+        assert pl.x == ref
+        assert all(type(v) is float for v in pl.x)
+    with pytest.raises(ValueError):
+        pl.x = [0.0] * 9
