@@ -3,7 +3,9 @@
 Variants run interleaved step by step on the same synthetic drift data, so
 machine load hits all of them alike:
 
-  batched euler   the shipped configuration: fx/hx on the whole sigma matrix
+  kernel euler    the shipped configuration: the numerics compiled with numba (ukf_kernel.py)
+  kernel rk4      the same with the heaviest integration scheme
+  batched euler   the filterpy backend: filterpy's UKF with fx/hx on the whole sigma matrix
   batched rk2/rk4 the same with the heavier integration schemes
   per-point       filterpy's stock loop: fx and hx called once per sigma point
                   (euler, and rk4 as the naive implementation would be)
@@ -17,7 +19,7 @@ machine load hits all of them alike:
                   Cholesky per step fewer; the cost is a 5 ms lag in the
                   predicted a_x, a_y and a sigma spread without Q
   at REV          (with --baseline REV) the shipped configuration of ukf.py at
-                  that git revision, checked to give bit-identical estimates
+                  that git revision, with the largest difference of its estimates
 
 Every filter variant also gets its beta RMSE against the simulated truth
 (after 2.5 s, i.e. in the drift), so a faster variant shows what it costs.
@@ -155,12 +157,13 @@ class SharedPropagationUKF(SideslipUKF):
 
 
 class Real:
-    def __init__(self, batched: bool, scheme: str, mod=None, cls=None):
+    def __init__(self, batched: bool, scheme: str, mod=None, cls=None, backend="filterpy"):
         self.m = mod
         if cls is not None:
-            self.f = cls(SIM, UkfTuning.default().with_(scheme=scheme), DT, batched=batched)
+            self.f = cls(SIM, UkfTuning.default().with_(scheme=scheme), DT, batched=batched, backend=backend)
         elif mod is None:
-            self.f = SideslipUKF(SIM, UkfTuning.default().with_(scheme=scheme), DT, batched=batched)
+            self.f = SideslipUKF(SIM, UkfTuning.default().with_(scheme=scheme), DT, batched=batched,
+                                 backend=backend)
         else:
             self.f = mod.SideslipUKF(SIM, mod.UkfTuning.default().with_(scheme=scheme), DT, batched=batched)
         self.out = []
@@ -184,7 +187,9 @@ def main(argv=None) -> int:
         ap.error("--steps must be at least 10")
     data = drift_data(a.steps, a.seed)
     variants = {
-        "batched euler (shipped)": Real(True, "euler"),
+        "kernel euler (shipped)": Real(True, "euler", backend="kernel"),
+        "kernel rk4": Real(True, "rk4", backend="kernel"),
+        "batched euler (filterpy backend)": Real(True, "euler"),
         "batched rk2": Real(True, "rk2"),
         "batched rk4": Real(True, "rk4"),
         "shared euler (cheaper, approximate)": Real(True, "euler", cls=SharedPropagationUKF),
@@ -228,11 +233,11 @@ def main(argv=None) -> int:
               f"{c.min():8.0f} {np.median(c):8.0f} {np.percentile(c, 99):8.0f}  {rmse}")
     if a.baseline:
         old = variants[f"batched euler at {a.baseline}"]
-        same = old.out == variants["batched euler (shipped)"].out
-        c_old, c_new = cpu[f"batched euler at {a.baseline}"], cpu["batched euler (shipped)"]
+        diff = float(np.max(np.abs(np.array(old.out) - np.array(variants["kernel euler (shipped)"].out))))
+        c_old, c_new = cpu[f"batched euler at {a.baseline}"], cpu["kernel euler (shipped)"]
         print(f"shipped vs {a.baseline}: cpu median x{np.median(c_old) / np.median(c_new):.2f} faster; "
-              f"estimates {'bit-identical' if same else 'DIFFERENT'} over {a.steps} steps")
-    w = wall["batched euler (shipped)"]
+              f"largest difference of (u, v, r, beta, beta_std) {diff:.1e} over {a.steps} steps")
+    w = wall["kernel euler (shipped)"]
     ok = np.percentile(w, 99) < 1000.0
     print(f"shipped p99 wall {np.percentile(w, 99):.0f} us: {'meets' if ok else 'MISSES'} the 1 ms target; "
           f"speed-up over per-point (median) x{np.median(wall['per-point euler (filterpy loop)']) / np.median(w):.1f}")

@@ -416,6 +416,35 @@ def test_batched_matches_filterpy_per_point(tuning):
     assert np.max(np.abs(a.x - b.x)) < 1e-9
 
 
+@pytest.mark.parametrize("scheme,grip", [("euler", True), ("rk4", True), ("rk2", False)])
+def test_compiled_kernel_matches_filterpy_backend(tuning, scheme, grip):
+    """The shipped backend (ukf_kernel, compiled) is filterpy's UKF up to summation order, over a whole drift."""
+    tun = tuning.with_(scheme=scheme, grip_enabled=grip)
+    X = simulate(SIM, 3.0, drift_controller)[::1]
+    S = sensors(SIM, X, Noise(), np.random.default_rng(11))
+    a = SideslipUKF(SIM, tun, DT, backend="kernel")
+    b = SideslipUKF(SIM, tun, DT, backend="filterpy")
+    worst_x = worst_nis = 0.0
+    for k, s in enumerate(S):
+        s = s.copy()
+        if k % 7 == 3:
+            s[1] = np.nan
+        if k % 11 == 5:
+            s[3:5] = np.nan
+        m = UkfMeasurement(s[0], s[1], s[2], s[3:7], tau=s[7:11])
+        for f in (a, b):
+            f.update(m)
+            f.predict(s[7:11], dt=DT * (1 + (k % 3)))
+        worst_x = max(worst_x, float(np.max(np.abs(a.x - b.x))))
+        ea, eb = a.estimate(), b.estimate()
+        assert ea.flags == eb.flags
+        worst_nis = max(worst_nis, abs(ea.nis - eb.nis) / max(1.0, abs(eb.nis)))
+        np.testing.assert_allclose(a.P, b.P, rtol=0, atol=1e-9)
+    print(f"kernel vs filterpy ({scheme}, grip {grip}): max |dx| {worst_x:.2e}, max rel dNIS {worst_nis:.2e}")
+    assert worst_x < 1e-8 and worst_nis < 1e-8
+    assert a.n == (7 if grip else 6)
+
+
 def test_vector_sigma_points_equal_filterpys():
     rng = np.random.default_rng(10)
     A = rng.normal(size=(7, 7))

@@ -60,6 +60,7 @@ from numpy.linalg import LinAlgError
 from scipy.linalg import eigh
 
 from .. import model
+from . import ukf_kernel
 from ..params import SIM, VehicleParams
 
 IU, IV, IR, IBG, IBX, IBY, IK = range(7)
@@ -419,7 +420,85 @@ class _BatchedUKF(UnscentedKalmanFilter):
         self._mahalanobis = None
 
 
+class _KernelFilter:
+    """The part of filterpy's UKF interface SideslipUKF uses, on the compiled kernel (ukf_kernel).
+
+    x, P, Q, y, SI and sigmas_f mean what they mean on filterpy's
+    UnscentedKalmanFilter; `points_fn` is the object itself (prime and
+    sigma_points, as on _VectorMerwePoints). The square root of the last
+    covariance given to prime() is remembered, as _VectorMerwePoints does, so
+    that the next predict draws its sigma points without factoring again.
+    """
+
+    def __init__(self, n: int, tuning: "UkfTuning", mc: np.ndarray, tc: np.ndarray, sqrt):
+        self.n = n
+        self.x = np.zeros(n)
+        self.P = np.eye(n)
+        self.Q = np.zeros((n, n))
+        self.y = np.zeros(0)
+        self.SI = np.zeros((0, 0))
+        self.sigmas_f = np.zeros((2 * n + 1, n))
+        self.Wm, self.Wc = ukf_kernel.merwe_weights(n, tuning.alpha, tuning.beta, tuning.kappa)
+        self._mc, self._tc = mc, tc
+        self._scale = float(tc[ukf_kernel.T_SCALE])
+        self._sqrt = sqrt               # SideslipUKF._sqrt: Cholesky, or the eigen repair (flags it)
+        self._U = np.zeros((n, n))
+        self._U_next = np.zeros((n, n))
+        self._key: Optional[bytes] = None
+        self.points_fn = self
+
+    def prime(self, P: np.ndarray) -> np.ndarray:
+        """Strict upper square root of scale * P (LinAlgError if not positive definite), remembered for P."""
+        P = np.ascontiguousarray(P, dtype=float)
+        if not ukf_kernel.chol_upper(P, self._scale, self._U):
+            self._key = None
+            raise LinAlgError("covariance is not positive definite")
+        self._key = P.tobytes()
+        return self._U
+
+    def _factor(self, P: np.ndarray) -> np.ndarray:
+        if self._key is not None and P.tobytes() == self._key:
+            return self._U
+        return np.ascontiguousarray(self._sqrt(self._scale * P))
+
+    def sigma_points(self, x: np.ndarray, P: np.ndarray) -> np.ndarray:
+        sig = np.empty((2 * self.n + 1, self.n))
+        ukf_kernel.sigma_points(np.ascontiguousarray(x, dtype=float), self._factor(P), sig)
+        return sig
+
+    def predict(self, dt: float, tau: np.ndarray, nsub: int) -> None:
+        """Process noise, sigma points, process model, unscented transform, sigma points of the prior."""
+        U = self._factor(self.P)
+        x, P = self.x.copy(), self.P.copy()
+        ok = ukf_kernel.predict(x, P, U, tau, dt, nsub, self._mc, self._tc, self.Wm, self.Wc,
+                                self.sigmas_f, self.Q, self._U_next)
+        self.x, self.P = x, P
+        if ok:
+            self._U, self._U_next = self._U_next, self._U
+            self._key = P.tobytes()
+        else:  # the prior lost definiteness: draw through _sqrt, which repairs and flags it
+            self._key = None
+            self.sigmas_f = self.sigma_points(x, P)
+
+    def update(self, z: np.ndarray, R: np.ndarray, mask: np.ndarray, tau: np.ndarray) -> float:
+        """Kalman update; returns the NIS. A non-positive-definite innovation covariance leaves x NaN (reset)."""
+        m = z.shape[0]
+        x, P = self.x.copy(), self.P.copy()
+        self.y = np.empty(m)
+        self.SI = np.empty((m, m))
+        nis = ukf_kernel.update(x, P, self.sigmas_f, np.ascontiguousarray(z, dtype=float), mask, R, tau,
+                                self._mc, self._tc, self.Wm, self.Wc, self.y, self.SI)
+        if nis != nis:
+            x[:] = math.nan  # _condition resets the filter and flags it
+        self.x, self.P = x, P
+        self._key = None
+        return nis
+
+
 # ---------------------------------------------------------------- the estimator
+_KERNEL_WARM = False  # set once per process by the first kernel-backed SideslipUKF
+
+
 class SideslipUKF:
     """UKF sideslip estimator; see the module docstring for the model.
 
@@ -428,9 +507,12 @@ class SideslipUKF:
     """
 
     def __init__(self, params: VehicleParams = SIM, tuning: UkfTuning | None = None,
-                 dt: float = 0.005, batched: bool = True):
+                 dt: float = 0.005, batched: bool = True, backend: str = "kernel"):
         if not (dt > 0 and math.isfinite(dt)):
             raise ValueError(f"dt must be positive and finite, got {dt!r}")
+        if backend not in ("kernel", "filterpy"):
+            raise ValueError(f"backend must be 'kernel' or 'filterpy', got {backend!r}")
+        self.backend = backend
         self.p = params
         self.t = tuning if tuning is not None else UkfTuning.default()
         # The filter's copy of the model: the paper's, with the slip-angle
@@ -457,7 +539,10 @@ class SideslipUKF:
         self._sqrt_repaired = False
         points = (_VectorMerwePoints if batched else MerweScaledSigmaPoints)(
             self.n, alpha=t.alpha, beta=t.beta, kappa=t.kappa, sqrt_method=self._sqrt)
-        if batched:
+        if backend == "kernel":
+            self.kf = _KernelFilter(self.n, t, ukf_kernel.model_consts(self.pm, params),
+                                    ukf_kernel.tuning_consts(t, self.n), self._sqrt)
+        elif batched:
             self.kf = _BatchedUKF(dim_x=self.n, dim_z=DIM_Z, dt=dt, hx=self._hx_batch,
                                   fx=self._fx_batch, points=points)
         else:
@@ -466,6 +551,21 @@ class SideslipUKF:
         self._spread = math.sqrt(self.n + t.alpha ** 2 * (self.n + t.kappa) - self.n)
         self._nsub = 1
         self.reset()
+        if backend == "kernel":
+            self._warm_up()
+
+    def _warm_up(self) -> None:
+        """Run one predict and update, then reset: numba compiles (or loads its cache) on the first call,
+        which takes 0.1-1 s, and that must happen before the control loop starts, not in its first period."""
+        global _KERNEL_WARM
+        if _KERNEL_WARM:
+            return
+        self.predict([0.1, 0.1, 0.1, 0.1])
+        self.update(UkfMeasurement(0.0, 0.0, 0.0, [0.0] * 4, tau=[0.1] * 4))
+        self.update(UkfMeasurement(0.0, None, None, None))
+        self.estimate()
+        self.reset()
+        _KERNEL_WARM = True
 
     def _bind_model(self) -> None:
         """Constants of the filter's model, computed once by the expressions model.py evaluates per call."""
@@ -595,15 +695,23 @@ class SideslipUKF:
         sigma-point generator (see _VectorMerwePoints.prime).
         """
         kf = self.kf
+        t = self.t
+        if self.backend == "kernel":  # the same checks, compiled; only the rare repair stays here
+            st = ukf_kernel.condition(kf.x, kf.P, kf._U, kf._scale, t.max_abs_speed, t.max_abs_yaw, check_pd)
+            if st == ukf_kernel.COND_OK:
+                kf._key = kf.P.tobytes() if check_pd else kf._key
+                return
+            if st == ukf_kernel.COND_RESET:
+                self._reset_keep_io(flags)
+                return
         P = 0.5 * (kf.P + kf.P.T)
         x = kf.x
-        t = self.t
         if (not np.isfinite(x).all() or not np.isfinite(P).all()
                 or abs(x[IU]) > t.max_abs_speed or abs(x[IV]) > t.max_abs_speed
                 or abs(x[IR]) > t.max_abs_yaw):
             self._reset_keep_io(flags)
             return
-        check = self.kf.points_fn.prime if self.batched else _chol_lower
+        check = self.kf.points_fn.prime if (self.batched or self.backend == "kernel") else _chol_lower
         try:
             if check_pd:
                 check(P)
@@ -715,6 +823,8 @@ class SideslipUKF:
         each coordinate). Steps are chosen so h * lambda <= stiff_z. At speed
         this is one step per 5 ms; at a standstill a few.
         """
+        if self.backend == "kernel":
+            return ukf_kernel.substeps(self.kf.x, self.kf.P, dt, self.kf._mc, self.kf._tc)
         t, p = self.t, self.pm
         x = self.kf.x.tolist()
         d = self.kf.P.diagonal().tolist()
@@ -821,7 +931,8 @@ class SideslipUKF:
         kf = self.kf
         if not (np.isfinite(kf.x).all() and np.isfinite(kf.P).all()):
             self._condition(flags)          # someone left a NaN in the state: reset first
-        kf.Q = self._Q(dt, tau)
+        if self.backend != "kernel":  # (the kernel computes Q itself, by the same expressions)
+            kf.Q = self._Q(dt, tau)
         self._sqrt_repaired = False
         self._nsub = self._substeps(dt)
         kf.predict(dt=dt, tau=tau, nsub=self._nsub)
@@ -880,9 +991,12 @@ class SideslipUKF:
         if R is None:
             R = self._R_of_mask[key] = np.diag(self._Rdiag[mask])
         full = nw == 4 and m[0] and m[1] and m[2]
-        kf.update(z if full else z[mask], R=R, mask=mask, tau=tau)
-        y = kf.y
-        self._nis = float(y @ kf.SI @ y)
+        nis = kf.update(z if full else z[mask], R=R, mask=mask, tau=tau)
+        if self.backend == "kernel":
+            self._nis = float(nis)
+        else:
+            y = kf.y
+            self._nis = float(y @ kf.SI @ y)
         self._nis_dof = int(m.count(True))
         self._fresh_sigmas = False
         self._condition(flags)
