@@ -173,6 +173,15 @@ install_can() {
     done
 }
 
+# Compile the numba kernels into the service's cache as the service user, so
+# the agent's first start does not spend ~10 s compiling (see the unit's
+# NUMBA_CACHE_DIR; /opt is read-only to the service).
+warm_kernels() {
+    local cache=/var/lib/drift-hil/numba-cache
+    run install -d -m 0750 -o "$SERVICE_USER" -g "$SERVICE_USER" /var/lib/drift-hil "$cache"
+    run runuser -u "$SERVICE_USER" -- env NUMBA_CACHE_DIR="$cache" "$VENV/bin/python" -m vehicle_agent.jit
+}
+
 install_units() {
     install_file "$DEPLOY/systemd/can0.service" "$UNIT_DIR/can0.service" 0644
     install_file "$DEPLOY/systemd/vehicle-agent.service" "$UNIT_DIR/vehicle-agent.service" 0644
@@ -191,6 +200,7 @@ main() {
     install_venv
     install_configs
     install_can
+    warm_kernels
     install_units
     printf 'done. Status: systemctl status can0 vehicle-agent; logs: journalctl -u vehicle-agent -f\n'
     if ((!start_now)); then

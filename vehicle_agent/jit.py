@@ -43,3 +43,40 @@ def njit(fn=None, **kw):
         return _numba.njit(**kw)(f)
 
     return deco if fn is None else deco(fn)
+
+
+def warm_up() -> dict:
+    """Compile (or load from the cache) every compiled kernel the agent and the virtual car use.
+
+    Returns seconds per kernel family. Run once after installing
+    (`python -m vehicle_agent.jit`), so the first start of the agent does not
+    spend ~10 s compiling, and by the test suite before it starts processes.
+    """
+    import time
+
+    import numpy as np
+
+    from . import model_kernel
+    from .estimation.ukf import SideslipUKF
+    from .params import SIM
+
+    out = {}
+    t0 = time.perf_counter()
+    x = np.zeros(10)
+    x[3] = 1.0
+    model_kernel.rk4_inplace(x, np.zeros(4), 1e-3, model_kernel.consts(SIM), 1)
+    out["plant"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    SideslipUKF()
+    out["ukf"] = time.perf_counter() - t0
+    return out
+
+
+if __name__ == "__main__":  # pragma: no cover - exercised by the deploy script
+    import sys
+
+    times = warm_up()
+    where = os.environ.get("NUMBA_CACHE_DIR") or "next to the sources (__pycache__)"
+    print(f"numba {'on' if HAVE_NUMBA else 'OFF'}; kernels ready: "
+          + ", ".join(f"{k} {v:.2f} s" for k, v in times.items()) + f"; cache {where}")
+    sys.exit(0)

@@ -923,13 +923,17 @@ class SideslipUKF:
         if tau.shape != (4,):
             raise ValueError(f"tau_meas needs 4 torques (FL, FR, RL, RR), got shape {tau.shape}")
         flags: set[str] = set()
-        bad = ~np.isfinite(tau)
-        if bad.any():
-            tau = np.where(bad, self._tau, tau)
+        t0, t1, t2, t3 = tau.tolist()
+        if not (t0 - t0 == 0.0 and t1 - t1 == 0.0 and t2 - t2 == 0.0 and t3 - t3 == 0.0):  # a NaN or inf
+            tau = np.where(np.isfinite(tau), tau, self._tau)
             flags.add("tau_missing")
         self._tau = tau
         kf = self.kf
-        if not (np.isfinite(kf.x).all() and np.isfinite(kf.P).all()):
+        if self.backend == "kernel":
+            finite = ukf_kernel.all_finite(kf.x, kf.P)
+        else:
+            finite = np.isfinite(kf.x).all() and np.isfinite(kf.P).all()
+        if not finite:
             self._condition(flags)          # someone left a NaN in the state: reset first
         if self.backend != "kernel":  # (the kernel computes Q itself, by the same expressions)
             kf.Q = self._Q(dt, tau)
@@ -1027,8 +1031,9 @@ class SideslipUKF:
         if math.sqrt(s2) < self.t.min_speed_beta:
             flags.add("low_speed")
         s2 = max(s2, self.t.min_speed_beta ** 2)
-        J = np.array([-v / s2, u / s2])
-        var = float(J @ P[:2, :2] @ J)
+        j0, j1 = -v / s2, u / s2            # d beta / d(u, v)
+        (puu, puv), (pvu, pvv) = P[:2, :2].tolist()
+        var = j0 * (puu * j0 + puv * j1) + j1 * (pvu * j0 + pvv * j1)
         return UkfEstimate(
             u=u, v=v, r=xs[IR], beta=math.atan2(v, u), beta_std=math.sqrt(max(var, 0.0)),
             b_gyro=xs[IBG], b_ax=xs[IBX], b_ay=xs[IBY],

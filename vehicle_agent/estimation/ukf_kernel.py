@@ -445,3 +445,15 @@ def substeps(x, P, dt, mc, tc):
         return nmax
     n = max(math.ceil(dt / tc[T_MAX_SUBSTEP] - 1e-9), math.ceil(dt * lam / tc[T_STIFF_Z] - 1e-9), 1)
     return min(n, nmax)
+
+
+@njit
+def all_finite(x, P):
+    for i in range(x.shape[0]):
+        if not math.isfinite(x[i]):
+            return False
+    for i in range(P.shape[0]):
+        for j in range(P.shape[1]):
+            if not math.isfinite(P[i, j]):
+                return False
+    return True
