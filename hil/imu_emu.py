@@ -25,6 +25,8 @@ from protocol import imu_node
 from protocol.wire import FrameError
 
 G = 9.81
+_GYRO_SAT = int(imu_node.ImuFlags.GYRO_SATURATED)
+_ACCEL_SAT = int(imu_node.ImuFlags.ACCEL_SATURATED)
 
 
 @dataclass(frozen=True)
@@ -80,16 +82,19 @@ class ImuEmulator:
                 self.gyro_bias += c.gyro_bias_rw * math.sqrt(self.period) * self.rng.standard_normal(3)
             if c.accel_bias_rw:
                 self.accel_bias += c.accel_bias_rw * math.sqrt(self.period) * self.rng.standard_normal(3)
-            n = self.rng.standard_normal(6)
-            gyro = np.array([0.0, 0.0, r]) + self.gyro_bias + c.gyro_sigma * n[:3]
-            acc = np.array([ax, ay, G]) + self.accel_bias + c.accel_sigma * n[3:]
-            gyro, fg = imu_node.clamp_axes(tuple(gyro), imu_node.GYRO_LSB)
-            acc, fa = imu_node.clamp_axes(tuple(acc), imu_node.ACCEL_LSB)
-            flags = (int(imu_node.ImuFlags.GYRO_SATURATED) if fg else 0) | \
-                    (int(imu_node.ImuFlags.ACCEL_SATURATED) if fa else 0)
-            s = imu_node.ImuSample(self.counter, gyro, acc, flags=flags, t_us=int(t * 1e6) & 0xFFFF)
-            self.counter = (self.counter + 1) & 0xFF
-            frames = [m.encode() for m in imu_node.sample_frames(s)]
+            n0, n1, n2, n3, n4, n5 = self.rng.standard_normal(6).tolist()
+            # (truth + bias) + sigma * noise per axis: the float64 arithmetic numpy's vector form did
+            gb0, gb1, gb2 = self.gyro_bias.tolist()
+            ab0, ab1, ab2 = self.accel_bias.tolist()
+            gs, as_ = c.gyro_sigma, c.accel_sigma
+            gyro = ((0.0 + gb0) + gs * n0, (0.0 + gb1) + gs * n1, (r + gb2) + gs * n2)
+            acc = ((ax + ab0) + as_ * n3, (ay + ab1) + as_ * n4, (G + ab2) + as_ * n5)
+            gyro, fg = imu_node.clamp_axes(gyro, imu_node.GYRO_LSB)
+            acc, fa = imu_node.clamp_axes(acc, imu_node.ACCEL_LSB)
+            flags = (_GYRO_SAT if fg else 0) | (_ACCEL_SAT if fa else 0)
+            k = self.counter
+            self.counter = (k + 1) & 0xFF
+            frames = imu_node.sample_payloads(k, gyro, acc, flags, int(t * 1e6) & 0xFFFF)
             good = not self.garbage
             if not good:
                 frames = self._corrupt(frames)

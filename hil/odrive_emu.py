@@ -20,12 +20,16 @@ through the gear ratio and the wheel's direction sign.
 """
 from __future__ import annotations
 
+import math
+import struct
 from dataclasses import dataclass
 from typing import Optional
 
-from protocol import can_frames
 from protocol import odrive as od
 from protocol.wire import FrameError
+
+_CLOSED_LOOP = od.AxisState.CLOSED_LOOP_CONTROL
+_F32 = struct.Struct("<f")
 
 
 @dataclass(frozen=True)
@@ -62,11 +66,19 @@ class ODriveEmulator:
         # controllers powered up at different instants would: four heartbeats
         # in the same 5 ms period would be a load spike no real bus sees.
         ph = (cfg.node_id % 4) / 4.0
-        self._next = {"hb": t0 + ph / cfg.heartbeat_hz, "fb": t0, "bus": t0 + ph / cfg.bus_hz}
+        self._next_hb = t0 + ph / cfg.heartbeat_hz
+        self._next_fb = t0
+        self._next_bus = t0 + ph / cfg.bus_hz
         self._due = t0
         self.pos_rev = 0.0
         self._pos_t = t0
         self._tau_cmd = 0.0  # cached wheel torque command (recomputed on every state change)
+        # The drive train is fixed per axis: check it once here (as every conversion would), then the
+        # per-frame conversions below are the same expressions as protocol.odrive's, unchecked.
+        od.wheel_to_motor_velocity(0.0, cfg.gear_ratio, cfg.direction)
+        self._g, self._d = cfg.gear_ratio, cfg.direction
+        self._torque_id = cfg.node_id << 5 | od.Cmd.SET_INPUT_TORQUE if 0 <= cfg.node_id <= od.NODE_ID_MAX else -1
+        self._torque_lim = od.bounds(od.DEFAULT_LIMITS).tq
 
     # ---------------------------------------------------------------- state
     @property
@@ -78,10 +90,11 @@ class ODriveEmulator:
         return self._tau_cmd
 
     def _update_cmd(self) -> None:
-        if not self.enabled or self.control_mode != od.ControlMode.TORQUE_CONTROL:
+        if (self.axis_state != _CLOSED_LOOP or self.axis_error != 0
+                or self.control_mode != od.ControlMode.TORQUE_CONTROL):
             self._tau_cmd = 0.0
         else:
-            self._tau_cmd = float(od.motor_to_wheel_torque(self.input_torque, self.cfg.gear_ratio, self.cfg.direction))
+            self._tau_cmd = float(self.input_torque * self._g * self._d)  # od.motor_to_wheel_torque
 
     def _disarm(self, error: int) -> None:
         self.axis_error |= error
@@ -96,6 +109,16 @@ class ODriveEmulator:
     # -------------------------------------------------------------- receive
     def receive(self, arbitration_id: int, data: bytes, t: float) -> None:
         """Handle one frame from the bus; frames for other nodes are ignored."""
+        if arbitration_id == self._torque_id and data.__class__ is bytes and len(data) == 8:
+            # the frame of every control period: od.decode_odrive's checks, without building the message
+            (tq,) = _F32.unpack_from(data)
+            lo, hi = self._torque_lim
+            if lo <= tq <= hi:  # (False for NaN and +-inf)
+                self.last_rx_t = t
+                self.rx_frames += 1
+                self.input_torque = tq
+                self._update_cmd()
+                return
         node, _ = od.split_id(arbitration_id) if arbitration_id <= 0x7FF else (-1, -1)
         if node != self.cfg.node_id:
             return
@@ -135,33 +158,39 @@ class ODriveEmulator:
         self.rx_remote += 1
 
     # ---------------------------------------------------------------- cyclic
+    def watchdog(self, t: float) -> None:
+        """Disarm with WATCHDOG_TIMER_EXPIRED if nothing addressed the axis for watchdog_s in closed loop."""
+        w = self.cfg.watchdog_s
+        if w > 0 and self.axis_state == _CLOSED_LOOP and t - self.last_rx_t > w:
+            self._disarm(od.ODriveError.WATCHDOG_TIMER_EXPIRED)
+
     def tick(self, t: float, wheel_tau: float, wheel_omega: float) -> list[tuple[int, bytes]]:
         """Advance to time t (watchdog) and return the cyclic frames due now."""
+        self.watchdog(t)
         c = self.cfg
-        if c.watchdog_s > 0 and self.axis_state == od.AxisState.CLOSED_LOOP_CONTROL \
-                and t - self.last_rx_t > c.watchdog_s:
-            self._disarm(od.ODriveError.WATCHDOG_TIMER_EXPIRED)
-        if t + 1e-9 < self._due:
+        te = t + 1e-9
+        if te < self._due:
             return []
         out: list[tuple[int, bytes]] = []
         n = c.node_id
-        vel = float(od.wheel_to_motor_velocity(wheel_omega, c.gear_ratio, c.direction))
+        g, d = self._g, self._d
+        vel = float(wheel_omega * g * d / (2.0 * math.pi))  # od.wheel_to_motor_velocity
         self.pos_rev += vel * (t - self._pos_t)  # encoder position: integrated at the feedback rate
         self._pos_t = t
-        if t + 1e-9 >= self._next["fb"]:
-            self._next["fb"] += 1.0 / c.feedback_hz
-            out.append(can_frames.encode(od.GetEncoderEstimates(n, self.pos_rev, vel)))
+        if te >= self._next_fb:
+            self._next_fb += 1.0 / c.feedback_hz
+            out.append(od.encoder_estimates_frame(n, self.pos_rev, vel))
             tgt = self.input_torque if self.enabled else 0.0
-            est = float(od.wheel_to_motor_torque(wheel_tau, c.gear_ratio, c.direction))
-            out.append(can_frames.encode(od.GetTorques(n, tgt, est)))
-        if t + 1e-9 >= self._next["hb"]:
-            self._next["hb"] += 1.0 / c.heartbeat_hz
+            est = float(wheel_tau / g * d)  # od.wheel_to_motor_torque
+            out.append(od.torques_frame(n, tgt, est))
+        if te >= self._next_hb:
+            self._next_hb += 1.0 / c.heartbeat_hz
             if self.heartbeat_on:
-                out.append(can_frames.encode(od.Heartbeat(n, self.axis_error, int(self.axis_state), 0, 1)))
+                out.append(od.heartbeat_frame(n, self.axis_error, int(self.axis_state), 0, 1))
                 self.n_hb += 1
                 self.last_hb_error, self.last_hb_state = self.axis_error, int(self.axis_state)
-        if t + 1e-9 >= self._next["bus"]:
-            self._next["bus"] += 1.0 / c.bus_hz
-            out.append(can_frames.encode(od.GetBusVoltageCurrent(n, c.bus_voltage, abs(self.input_torque) * 2.0)))
-        self._due = min(self._next.values())
+        if te >= self._next_bus:
+            self._next_bus += 1.0 / c.bus_hz
+            out.append(od.bus_voltage_current_frame(n, c.bus_voltage, abs(self.input_torque) * 2.0))
+        self._due = min(self._next_hb, self._next_fb, self._next_bus)
         return out

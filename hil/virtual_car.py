@@ -21,6 +21,8 @@ from .imu_emu import ImuEmuConfig, ImuEmulator
 from .odrive_emu import ODriveEmuConfig, ODriveEmulator
 from .plant import Plant
 
+_NONE: list = []
+
 
 @dataclass(frozen=True)
 class CarConfig:
@@ -57,11 +59,22 @@ class VirtualCar:
         self.tx_dropped = 0
         self.rx_errors = 0  # receive calls that raised (link down)
         self.frozen = False  # fault injection hook (unused by default)
+        self._by_node: dict[int, list[ODriveEmulator]] = {}
+        for ax in self.axes:
+            self._by_node.setdefault(ax.cfg.node_id, []).append(ax)
+        self._odom_k = cfg.odom_sigma / p.Rw  # (the plant's params are cfg.params)
+
+    def _axes_for(self, arbitration_id: int) -> list[ODriveEmulator]:
+        """The axes a frame can concern: only its node's (each emulator ignores other nodes' frames)."""
+        if arbitration_id.__class__ is int and 0 <= arbitration_id <= 0x7FF:
+            return self._by_node.get(arbitration_id >> 5, _NONE)
+        return self.axes  # odd ids: let every emulator decide, as it always did
 
     def _drain(self, t: float) -> None:
+        recv = self.bus.recv
         for _ in range(10000):
             try:
-                m = self.bus.recv(timeout=0.0)
+                m = recv(timeout=0.0)
             except (can.CanError, OSError):
                 # SocketCAN: a link that went down (`ip link set vcan0 down`, a bus-off can0) flags every
                 # bound socket with ENETDOWN, raised once by the next recv. The car's controllers do not
@@ -72,20 +85,22 @@ class VirtualCar:
                 return
             if m.is_error_frame or m.is_extended_id:
                 continue
+            aid = m.arbitration_id
             if m.is_remote_frame:  # a poll: feeds the addressed axis' watchdog, carries no data
                 self.rx_remote += 1
-                for ax in self.axes:
-                    ax.receive_remote(m.arbitration_id, t)
+                for ax in self._axes_for(aid):
+                    ax.receive_remote(aid, t)
                 continue
             self.rx += 1
             data = bytes(m.data)
-            for ax in self.axes:
-                ax.receive(m.arbitration_id, data, t)
+            for ax in self._axes_for(aid):
+                ax.receive(aid, data, t)
 
     def _send(self, frames, t: float) -> None:
+        send, Message = self.bus.send, can.Message
         for aid, data in frames:
             try:
-                self.bus.send(can.Message(arbitration_id=aid, data=data, is_extended_id=False), timeout=0.0)
+                send(Message(arbitration_id=aid, data=data, is_extended_id=False), timeout=0.0)
                 self.tx += 1
             except can.CanError:
                 self.tx_dropped += 1
@@ -95,17 +110,24 @@ class VirtualCar:
         t = self.t
         self._drain(t)
         pl = self.plant
-        for i, ax in enumerate(self.axes):
-            pl.enabled[i] = ax.enabled
-            self.tau_cmd[i] = ax.wheel_torque_cmd()
-        pl.step(self.tau_cmd, self.dt)
+        axes, en, tau_cmd = self.axes, pl.enabled, self.tau_cmd
+        for i, ax in enumerate(axes):
+            en[i] = ax.enabled
+            tau_cmd[i] = ax.wheel_torque_cmd()
+        pl.step(tau_cmd, self.dt)
         self.t = t = t + self.dt
-        omega = pl.wheel_speeds()
+        te = t + 1e-9
         frames = []
-        for i, ax in enumerate(self.axes):
-            if t + 1e-9 >= ax._due:  # odometry noise drawn only when a frame goes out
-                omega[i] += self.cfg.odom_sigma / pl.params.Rw * self.rng.standard_normal()
-            frames += ax.tick(t, pl.x[6 + i], omega[i])
+        omega = None
+        x = None
+        for i, ax in enumerate(axes):
+            if te < ax._due:  # nothing due: all tick(t) would do is the watchdog
+                ax.watchdog(t)
+                continue
+            if omega is None:
+                omega, x = pl.wheel_speeds(), pl.x
+            omega[i] += self._odom_k * self.rng.standard_normal()  # odometry noise only when a frame goes out
+            frames += ax.tick(t, x[6 + i], omega[i])
         if self.imu.due(t):
             ax_, ay_ = pl.accel()
             frames += self.imu.tick(t, pl.x[5], ax_, ay_)

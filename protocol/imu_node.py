@@ -63,6 +63,7 @@ __all__ = [
     "check_sample",
     "decode_sample",
     "ImuAssembler",
+    "sample_payloads",
     "clamp_axes",
 ]
 
@@ -345,6 +346,10 @@ class ImuAssembler:
         try:
             if gyro is None or accel is None:
                 raise FrameError(f"status {msg.counter} arrived without its gyro/accel frames", "counter")
+            if gyro.__class__ is bytes:  # pending from push_frame
+                gyro = ImuGyro.from_payload(gyro)
+            if accel.__class__ is bytes:
+                accel = ImuAccel.from_payload(accel)
             missed = 0 if self._last is None else (msg.counter - self._last - 1) % 256
             sample = check_sample(gyro, accel, msg, missed)
         except FrameError:
@@ -353,6 +358,60 @@ class ImuAssembler:
         self._last = msg.counter
         self.good += 1
         return sample
+
+
+    def push_frame(self, arbitration_id: int, data: bytes) -> ImuSample | None:
+        """``push(decode_imu(arbitration_id, data))`` for an 8-byte frame of an IMU id, the same
+        result and the same FrameError, without building the three frame messages: a receiver's
+        hot path (three frames a sample at the IMU rate)."""
+        if data.__class__ is not bytes:
+            data = bytes(data)
+        if len(data) != 8 or arbitration_id not in _TYPES:
+            return self.push(decode_imu(arbitration_id, data))
+        if arbitration_id == GYRO_ID:
+            self._gyro = data  # pending as received; push() decodes it if it closes the sample
+            return None
+        if arbitration_id == ACCEL_ID:
+            self._accel = data
+            return None
+        gyro, accel = self._gyro, self._accel
+        if not (gyro.__class__ is bytes and accel.__class__ is bytes):
+            return self.push(ImuStatus.from_payload(data))  # a pending message (push) or a missing frame
+        self._gyro = self._accel = None
+        counter, flags, t_us, temp, _ = _STATUS.unpack_from(data)
+        gc, gxyz = _unpack_vec(gyro, GYRO_LSB)
+        ac, axyz = _unpack_vec(accel, ACCEL_LSB)
+        try:  # check_sample, on the raw frames
+            nib = counter & 0xF
+            if gc != nib or ac != nib:
+                raise FrameError(
+                    f"counter nibbles gyro={gc} accel={ac} status={counter}&0xF={nib} disagree", "counter")
+            want = crc8(gyro + accel + data[:7])
+            if data[7] != want:
+                raise FrameError(f"sample {counter}: CRC 0x{data[7]:02X}, computed 0x{want:02X}", "checksum")
+        except FrameError:
+            self.bad += 1
+            raise
+        missed = 0 if self._last is None else (counter - self._last - 1) % 256
+        self._last = counter
+        self.good += 1
+        return ImuSample(counter, gxyz, axyz, flags, t_us, temp, missed)
+
+
+def sample_payloads(counter: int, gyro: tuple[float, float, float], accel: tuple[float, float, float],
+                    flags: int = 0, t_us: int = 0, temperature_c: int = 0) -> list[tuple[int, bytes]]:
+    """``[m.encode() for m in sample_frames(ImuSample(counter, gyro, accel, flags, t_us,
+    temperature_c))]``, byte for byte and error for error, without the intermediate messages: an
+    IMU node's (or emulator's) hot path."""
+    if (counter.__class__ is int and flags.__class__ is int and t_us.__class__ is int
+            and temperature_c.__class__ is int and 0 <= counter <= 255 and 0 <= flags <= 255
+            and 0 <= t_us <= 0xFFFF and -128 <= temperature_c <= 127 and len(gyro) == 3 and len(accel) == 3):
+        g = _pack_vec("gyro", counter & 0xF, tuple(gyro), GYRO_LSB)
+        a = _pack_vec("accel", counter & 0xF, tuple(accel), ACCEL_LSB)
+        head = _STATUS.pack(counter, flags, t_us, temperature_c, 0)
+        return [(GYRO_ID, g), (ACCEL_ID, a), (STATUS_ID, head + bytes((crc8(g + a + head),)))]
+    s = ImuSample(counter, gyro, accel, flags=flags, t_us=t_us, temperature_c=temperature_c)
+    return [m.encode() for m in sample_frames(s)]
 
 
 def clamp_axes(xyz: Iterable[float], lsb: float) -> tuple[tuple[float, float, float], bool]:

@@ -77,6 +77,12 @@ __all__ = [
     "GetTorques",
     "MESSAGE_TYPES",
     "decode_odrive",
+    "bounds",
+    "encoder_estimates_frame",
+    "torques_frame",
+    "bus_voltage_current_frame",
+    "heartbeat_frame",
+    "input_torque_frame",
     "wheel_to_motor_torque",
     "motor_to_wheel_torque",
     "wheel_to_motor_velocity",
@@ -705,6 +711,87 @@ _FAST_DECODE = {
     Cmd.SET_INPUT_TORQUE: (_fast_input_torque, (4, 8)),
     Cmd.GET_BUS_VOLTAGE_CURRENT: (_fast_bus, (8,)),
 }
+
+
+def bounds(limits: Limits = DEFAULT_LIMITS) -> _Bounds:
+    """A Limits' bounds as the checked code widens them to float32 (cached): ``.tq``, ``.est``,
+    ``.vel``, ``.volt``, ``.cur`` are (lo, hi) pairs. For receivers with their own fast path."""
+    return _bounds(limits)
+
+
+# --- frame builders for the cyclic traffic -------------------------------------
+#
+# ``X_frame(node, ...)`` == ``X(node, ...).encode(limits)``, byte for byte and
+# error for error, without building the frozen message (a few microseconds a
+# frame at thousands of frames per second). Anything the quick test does not
+# accept is handed to the message's own encode, which raises the precise
+# FrameError.
+
+
+def _quick_id(node_id, cmd: int):
+    if node_id.__class__ is int and 0 <= node_id <= NODE_ID_MAX and node_id not in RESERVED_NODE_IDS:
+        return node_id << 5 | cmd
+    return None
+
+
+def encoder_estimates_frame(node_id: int, pos_rev: float, vel_rev_s: float,
+                            limits: Limits = DEFAULT_LIMITS) -> tuple[int, bytes]:
+    aid = _quick_id(node_id, 0x09)
+    if aid is not None:
+        w = _wire2(pos_rev, vel_rev_s)
+        if w is not None:
+            lo, hi = _bounds(limits).vel
+            if lo <= w[2] <= hi:
+                return aid, w[0]
+    return GetEncoderEstimates(node_id, pos_rev, vel_rev_s).encode(limits)
+
+
+def torques_frame(node_id: int, target_nm: float, estimate_nm: float,
+                  limits: Limits = DEFAULT_LIMITS) -> tuple[int, bytes]:
+    aid = _quick_id(node_id, 0x1C)
+    if aid is not None:
+        w = _wire2(target_nm, estimate_nm)
+        if w is not None:
+            b = _bounds(limits)
+            if b.tq[0] <= w[1] <= b.tq[1] and b.est[0] <= w[2] <= b.est[1]:
+                return aid, w[0]
+    return GetTorques(node_id, target_nm, estimate_nm).encode(limits)
+
+
+def bus_voltage_current_frame(node_id: int, voltage_v: float, current_a: float,
+                              limits: Limits = DEFAULT_LIMITS) -> tuple[int, bytes]:
+    aid = _quick_id(node_id, 0x17)
+    if aid is not None:
+        w = _wire2(voltage_v, current_a)
+        if w is not None:
+            b = _bounds(limits)
+            if b.volt[0] <= w[1] <= b.volt[1] and b.cur[0] <= w[2] <= b.cur[1]:
+                return aid, w[0]
+    return GetBusVoltageCurrent(node_id, voltage_v, current_a).encode(limits)
+
+
+def heartbeat_frame(node_id: int, axis_error: int, axis_state: int, procedure_result: int = 0,
+                    trajectory_done: bool = False) -> tuple[int, bytes]:
+    aid = _quick_id(node_id, 0x01)
+    if (aid is not None and axis_error.__class__ is int and axis_state.__class__ is int
+            and procedure_result.__class__ is int and 0 <= axis_error <= 0xFFFFFFFF and 0 <= axis_state <= 0xFF
+            and 0 <= procedure_result <= 0xFF):
+        return aid, _HB8.pack(axis_error, axis_state, procedure_result, 1 if trajectory_done else 0, 0)
+    return Heartbeat(node_id, axis_error, axis_state, procedure_result, trajectory_done).encode()
+
+
+def input_torque_frame(node_id: int, torque_nm: float, limits: Limits = DEFAULT_LIMITS) -> tuple[int, bytes]:
+    aid = _quick_id(node_id, 0x0E)
+    if aid is not None and torque_nm.__class__ is float and torque_nm - torque_nm == 0.0:
+        try:
+            data = _F32.pack(torque_nm)
+        except (OverflowError, struct.error):
+            pass
+        else:
+            lo, hi = _bounds(limits).tq
+            if lo <= _F32.unpack(data)[0] <= hi:
+                return aid, data + _ZERO4
+    return SetInputTorque(node_id, torque_nm).encode(limits)
 
 
 def decode_odrive(arbitration_id: int, data: bytes, node_ids=DEFAULT_NODE_IDS, limits: Limits = DEFAULT_LIMITS) -> OdriveMessage:

@@ -26,6 +26,8 @@ from protocol.wire import FrameError
 
 from .motor_driver import Frame, MotorDriver
 
+_DRIVER, _IMU, _OTHER = 0, 1, 2  # who reads a frame id (CanIO._route)
+
 Tap = Callable[[float, int, bytes, str, bool], None]  # (t, id, data, "rx"|"tx", is_error)
 
 
@@ -105,14 +107,16 @@ class CanIO:
         self.estop_seen = False  # latched until take_flags()
         self.estop_source = ""
         self.last_tx_error: Optional[str] = None
+        self._routes: dict[int, int] = {}  # the driver's owns() is a function of the id alone
 
     # ---------------------------------------------------------------- receive
     def poll(self, t: float) -> int:
         """Drain what has arrived (bounded); returns the number of frames read."""
         n = 0
-        while n < self.max_rx:
+        recv, handle, max_rx = self.bus.recv, self._handle, self.max_rx
+        while n < max_rx:
             try:
-                msg = self.bus.recv(timeout=0.0)
+                msg = recv(timeout=0.0)
             except (can.CanError, OSError) as e:
                 self.stats.rx_errors["bus"] += 1
                 self.last_tx_error = str(e)
@@ -120,17 +124,27 @@ class CanIO:
             if msg is None:
                 break
             n += 1
-            self._handle(msg, t)
+            handle(msg, t)
         return n
 
     def _reject(self, kind: str) -> None:
         self.stats.rx_errors[kind] += 1
 
+    def _route(self, aid: int) -> int:
+        """Who reads a standard id: _DRIVER, _IMU or _OTHER (cached per id: 2048 at most)."""
+        r = self._routes.get(aid)
+        if r is None:
+            r = _DRIVER if self.driver.owns(aid) else (_IMU if aid in imu_node.IMU_IDS else _OTHER)
+            if aid.__class__ is int and 0 <= aid <= 0x7FF:
+                self._routes[aid] = r
+        return r
+
     def _handle(self, msg: can.Message, t: float) -> None:
         st = self.stats
         data = bytes(msg.data)
+        aid = msg.arbitration_id
         if self.tap:
-            self.tap(t, msg.arbitration_id, data, "rx", bool(msg.is_error_frame))
+            self.tap(t, aid, data, "rx", bool(msg.is_error_frame))
         if msg.is_error_frame:
             st.error_frames += 1
             return
@@ -140,9 +154,17 @@ class CanIO:
             return self._reject("rtr")
         if msg.is_extended_id:
             return self._reject("unknown_id")
-        aid = msg.arbitration_id
+        route = self._route(aid)
+        if route == _IMU and len(data) == 8:
+            try:  # == push(can_frames.decode(aid, data)): an 8-byte IMU frame always decodes
+                s = self._asm.push_frame(aid, data)
+            except FrameError as e:
+                return self._imu_reject(e)
+            if s is not None:
+                self._imu_sample(s, t)
+            return
         try:
-            if self.driver.owns(aid):
+            if route == _DRIVER:
                 if self.driver.handle(aid, data, t) == "estop":
                     self.estop_seen, self.estop_source = True, "can-odrive"
                 return
@@ -158,19 +180,26 @@ class CanIO:
             try:
                 s = self._asm.push(m)
             except FrameError as e:
-                if e.kind == "checksum":
-                    self.imu.checksum_errors += 1
-                else:
-                    self.imu.counter_jump = True
-                return self._reject(f"imu_{e.kind}")
+                return self._imu_reject(e)
             if s is not None:
-                if s.missed:
-                    self.imu.counter_jump = True
-                    self.imu.missed += s.missed
-                self.imu.sample, self.imu.t = s, t
-                self.imu.good += 1
+                self._imu_sample(s, t)
             return
         self._reject("unexpected")  # a valid frame nobody here consumes (e.g. commands to ODrives)
+
+    def _imu_reject(self, e: FrameError) -> None:
+        """A frame that does not make a good sample with the ones before it (counted as imu_<kind>)."""
+        if e.kind == "checksum":
+            self.imu.checksum_errors += 1
+        else:
+            self.imu.counter_jump = True
+        self._reject(f"imu_{e.kind}")
+
+    def _imu_sample(self, s: imu_node.ImuSample, t: float) -> None:
+        if s.missed:
+            self.imu.counter_jump = True
+            self.imu.missed += s.missed
+        self.imu.sample, self.imu.t = s, t
+        self.imu.good += 1
 
     def take_flags(self) -> tuple[bool, int, bool, str]:
         """(imu_counter_jump, imu_checksum_errors, estop_seen, estop_source) since the last call."""

@@ -1,6 +1,8 @@
 """ODrive CANSimple (firmware 0.6.x) implementation of MotorDriver."""
 from __future__ import annotations
 
+import math
+import struct
 from typing import Optional, Sequence
 
 from protocol import odrive as od
@@ -8,7 +10,21 @@ from protocol import odrive as od
 from .motor_driver import AxisStatus, Frame, MotorDriver
 
 
+_F32x2 = struct.Struct("<ff")
+_HB = struct.Struct("<IBBB")
+_HEARTBEAT, _ENCODER, _TORQUES = int(od.Cmd.HEARTBEAT), int(od.Cmd.GET_ENCODER_ESTIMATES), int(od.Cmd.GET_TORQUES)
+_CLOSED_LOOP = od.AxisState.CLOSED_LOOP_CONTROL
+_TWO_PI = 2.0 * math.pi
+
+
 class ODriveDriver(MotorDriver):
+    """The four axes' CANSimple traffic.
+
+    The node ids, gear ratio, wheel directions and limits are fixed at
+    construction: the receive fast path (the cyclic feedback, thousands of
+    frames a second) and the torque frames use tables built from them.
+    """
+
     def __init__(self, node_ids: Sequence[int] = od.DEFAULT_NODE_IDS, gear_ratio: float = 1.0,
                  wheel_dir: Sequence[float] = (1.0, 1.0, 1.0, 1.0), wheel_tau_max: float = 0.8):
         self.node_ids = od.validate_node_ids(tuple(node_ids))
@@ -19,6 +35,21 @@ class ODriveDriver(MotorDriver):
         self.limits = od.Limits.for_wheel_torque(wheel_tau_max, gear_ratio, margin=1.05)
         self._wheel_of = {n: i for i, n in enumerate(self.node_ids)}
         self.status = [AxisStatus() for _ in range(4)]
+        self._bounds = od.bounds(self.limits)
+        # arbitration id -> (cmd, wheel, gear ratio, direction) of the frames handle() reads without
+        # building a message; a wheel whose drive train fails od's check stays on the checked path
+        self._rx: dict[int, tuple[int, int, float, float]] = {}
+        self._tx_ok: list[bool] = []
+        for i, n in enumerate(self.node_ids):
+            try:
+                d = self.wheel_dir[i]
+                od.motor_to_wheel_velocity(0.0, self.gear_ratio, d)  # raises ValueError for a bad drive train
+            except (ValueError, IndexError):
+                self._tx_ok.append(False)
+                continue
+            self._tx_ok.append(True)
+            for cmd in (_HEARTBEAT, _ENCODER, _TORQUES):
+                self._rx[n << 5 | cmd] = (cmd, i, self.gear_ratio, d)
 
     def arm_frames(self) -> list[Frame]:
         out = []
@@ -37,9 +68,15 @@ class ODriveDriver(MotorDriver):
 
     def torque_frames(self, wheel_tau: Sequence[float]) -> list[Frame]:
         out = []
+        g, lim, ok = self.gear_ratio, self.limits, self._tx_ok
         for i, n in enumerate(self.node_ids):
-            m = float(od.wheel_to_motor_torque(wheel_tau[i], self.gear_ratio, self.wheel_dir[i]))
-            out.append(od.SetInputTorque(n, m).encode(self.limits))
+            d = self.wheel_dir[i]
+            tau = wheel_tau[i]
+            if ok[i] and tau.__class__ is float:
+                m = tau / g * d  # od.wheel_to_motor_torque, drive train checked at construction
+            else:
+                m = float(od.wheel_to_motor_torque(tau, g, d))
+            out.append(od.input_torque_frame(n, m, lim))
         return out
 
     def estop_frames(self) -> list[Frame]:
@@ -52,6 +89,36 @@ class ODriveDriver(MotorDriver):
         return (arbitration_id >> 5) in self._wheel_of and arbitration_id <= 0x7FF
 
     def handle(self, arbitration_id: int, data: bytes, t: float) -> Optional[str]:
+        fast = self._rx.get(arbitration_id)
+        if fast is not None and data.__class__ is bytes and len(data) == 8:
+            # The cyclic feedback: od.decode_odrive's checks (finite, within the limits) on the raw
+            # values, the same conversions as below; anything else takes the checked path.
+            cmd, i, g, d = fast
+            if cmd == _ENCODER:
+                pos, vel = _F32x2.unpack(data)
+                lo, hi = self._bounds.vel
+                if pos - pos == 0.0 and lo <= vel <= hi:
+                    s = self.status[i]
+                    s.fb_t = t
+                    s.omega = vel * _TWO_PI / g * d  # od.motor_to_wheel_velocity
+                    return None
+            elif cmd == _TORQUES:
+                tgt, est = _F32x2.unpack(data)
+                b = self._bounds
+                if b.tq[0] <= tgt <= b.tq[1] and b.est[0] <= est <= b.est[1]:
+                    s = self.status[i]
+                    s.tau_t = t
+                    s.tau_meas = est * g * d  # od.motor_to_wheel_torque
+                    s.tau_target = tgt * g * d
+                    return None
+            else:
+                err, state, _, _ = _HB.unpack_from(data)
+                s = self.status[i]
+                s.hb_t = t
+                s.axis_state = state
+                s.axis_error = err
+                s.closed_loop = state == _CLOSED_LOOP
+                return None
         m = od.decode_odrive(arbitration_id, data, self.node_ids, self.limits)
         i = self._wheel_of[m.node_id]
         s = self.status[i]
