@@ -13,13 +13,22 @@ from typing import Optional
 import numpy as np
 
 from protocol import keys, messages as msg
-from protocol.mcap_log import McapLogWriter, read_messages
+from protocol.mcap_log import McapLogError, McapLogWriter, read_messages
 
 from .metrics import RunSeries
 
 
 class RunLog:
-    """Thin writer for one run; `now_s` is the simulated clock."""
+    """Thin writer for one run; `now_s` is the simulated clock.
+
+    The per-period records are encoded straight to bytes (Message.json_bytes,
+    pose_in_frame_json, can_frame_json: the same bytes as the messages'
+    checked encoders) and CAN frames are written in batches: held until the
+    next other record or clock change (truth), so they land in the file in
+    the same order and at the same clock value, hence the same chunks.
+    """
+
+    _FRAME_BATCH = 256  # frames held at most (bounds the delay when only frames are logged)
 
     def __init__(self, path: str, vehicle_id: str = "car0", metadata: Optional[dict] = None):
         self.vid = keys.validate_vehicle_id(vehicle_id)
@@ -32,6 +41,9 @@ class RunLog:
         self.k_truth = keys.hil_truth_key(self.vid)
         self.k_pose = keys.hil_foxglove_topic(self.vid, "pose")
         self.k_frames = keys.can_frames_key(self.vid)
+        self._k_telemetry: dict[str, str] = {}
+        self._frames: list[tuple[bytes, int, int]] = []  # (json, t_ns, seq) not yet written
+        self._closed = False
 
     def seq(self, topic: str) -> int:
         s = self._seq.get(topic, 0)
@@ -39,26 +51,60 @@ class RunLog:
         return s
 
     def put(self, topic: str, m: msg.Message) -> None:
+        if self._frames:
+            self._flush_frames()
         self.w.write_message(topic, m, m.t_ns)
 
     def telemetry(self, m: msg.Message) -> None:
-        self.put(keys.telemetry_key(self.vid, m.stream), m)
+        self.put(self._telemetry_key(m.stream), m)
+
+    def telemetry_json(self, cls: type[msg.Message], data: bytes, t_ns: int, seq: int) -> None:
+        """telemetry(cls(...)) for the bytes cls.json_bytes(...) gave (t_ns and seq: the message's own)."""
+        if self._frames:
+            self._flush_frames()
+        self.w.write_encoded(self._telemetry_key(cls.stream), cls.schema_name, data, t_ns, seq, cls._full_schema)
+
+    def _telemetry_key(self, stream: Optional[str]) -> str:
+        k = self._k_telemetry.get(stream)  # type: ignore[arg-type]
+        if k is None:
+            k = self._k_telemetry[stream] = keys.telemetry_key(self.vid, stream)  # type: ignore[arg-type]
+        return k
 
     def truth(self, t_ns: int, x, tau_cmd) -> None:
+        if self._frames:
+            self._flush_frames()  # at the clock they were logged at
         self.t_s = t_ns * 1e-9
-        m = msg.HilTruth(t_ns=t_ns, seq=self.seq(self.k_truth), X=x[0], Y=x[1], psi=x[2], u=x[3], v=x[4], r=x[5],
-                         beta=math.atan2(x[4], x[3]), tau=list(x[6:10]), tau_cmd=list(tau_cmd))
-        self.put(self.k_truth, m)
-        self.w.write(self.k_pose, "foxglove.PoseInFrame", None, msg.pose_in_frame(t_ns, x[0], x[1], x[2]), t_ns)
+        seq = self.seq(self.k_truth)
+        X, Y, psi, u, v = x[0], x[1], x[2], x[3], x[4]
+        data = msg.HilTruth.json_bytes(t_ns, seq, X, Y, psi, u, v, x[5], math.atan2(v, u), list(x[6:10]),
+                                       list(tau_cmd))
+        w = self.w
+        w.write_encoded(self.k_truth, "drift.HilTruth", data, t_ns, seq, msg.HilTruth._full_schema)
+        w.write_encoded(self.k_pose, "foxglove.PoseInFrame", msg.pose_in_frame_json(t_ns, X, Y, psi), t_ns)
 
     def can_frame(self, t_ns: int, aid: int, data: bytes, direction: str, err: bool = False) -> None:
-        """One raw frame on `can/<vid>/frames` (pre-encoded: this is the log's hot path)."""
+        """One raw frame on `can/<vid>/frames` (pre-encoded and batched: this is the log's hot path)."""
+        if self._closed:
+            raise McapLogError(f"{self.w.path}: writer is closed")  # as the writer says for any late write
         seq = self.seq(self.k_frames)
-        self.w.write(self.k_frames, "drift.CanFrame", None, msg.can_frame_json(t_ns, seq, aid, data, direction, err),
-                     t_ns, sequence=seq)
+        fr = self._frames
+        fr.append((msg.can_frame_json(t_ns, seq, aid, data, direction, err), t_ns, seq))
+        if len(fr) >= self._FRAME_BATCH:
+            self._flush_frames()
+
+    def _flush_frames(self) -> None:
+        fr, self._frames = self._frames, []
+        self.w.write_batch(self.k_frames, "drift.CanFrame", fr)
 
     def close(self) -> None:
-        self.w.close()
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            if self._frames:
+                self._flush_frames()
+        finally:
+            self.w.close()
 
 
 def load_series(path: str, vehicle_id: Optional[str] = None) -> RunSeries:

@@ -28,16 +28,19 @@ def run_sim(scenario: str, out: str, seed: int = 0, noise: bool = True, vehicle_
                                             "control_hz": control_hz, "plant_hz": plant_hz})
     total = sum(s.duration for s in plan.segments)
     next_tick = [0.0]
+    State, TorqueCmd, Ref = msg.State, msg.TorqueCmd, msg.Ref
+    state_json, torque_json = State.json_bytes, TorqueCmd.json_bytes
 
     def on_record(rec: lockstep.Record) -> None:
         t_ns = int(round(rec.t * 1e9))
         log.truth(t_ns, rec.x, rec.tau_cmd)
         u, b, r = rec.ref
-        log.telemetry(msg.State(t_ns=t_ns, seq=log.seq("state"), phase=rec.phase, ref=msg.Ref(u=u, beta=b, r=r),
-                                u=rec.u_m, r=rec.r_m, beta_est=None, beta_std=None, beta_int=None,
-                                u_est=None, v_est=None, r_est=None, X=None, Y=None, psi=None,
-                                safety_state="running"))
-        log.telemetry(msg.TorqueCmd(t_ns=t_ns, seq=log.seq("torque_cmd"), tau=list(rec.tau_cmd)))
+        # the bytes of State(...).encode() / TorqueCmd(...).encode(), without building the messages
+        seq = log.seq("state")
+        log.telemetry_json(State, state_json(t_ns, seq, rec.phase, Ref(u, b, r), rec.u_m, rec.r_m, None, None, None,
+                                             None, None, None, None, None, None, "running"), t_ns, seq)
+        seq = log.seq("torque_cmd")
+        log.telemetry_json(TorqueCmd, torque_json(t_ns, seq, list(rec.tau_cmd)), t_ns, seq)
         if progress and rec.t >= next_tick[0]:
             progress(rec.t, total)
             next_tick[0] += 5.0

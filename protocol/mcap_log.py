@@ -208,6 +208,13 @@ class McapLogWriter:
         payload). Only the first call for a topic uses schema; later calls
         must give the same schema_name.
         """
+        data, log_time, pub = self._coerce(topic, message, log_time_ns, publish_time_ns)
+        with self._lock:
+            self._put(topic, schema_name, schema, data, log_time, pub, sequence)
+
+    @staticmethod
+    def _coerce(topic: str, message: Any, log_time_ns: Any, publish_time_ns: Any) -> tuple[bytes, int, int]:
+        """write()'s argument checks: (payload bytes, log time, publish time) or McapLogError."""
         cls = message.__class__
         if cls is bytes:
             data = message
@@ -230,67 +237,100 @@ class McapLogWriter:
         if log_time < 0:
             raise McapLogError(f"{topic}: log_time_ns must be >= 0, got {log_time}")
         pub = log_time if publish_time_ns is None else int(publish_time_ns)
-        with self._lock:
-            if self._closed or self._error is not None:
-                self._check_open()
-            entry = self._channels.get(topic)
-            if entry is None:
-                entry = self._register(topic, schema_name, schema)
-            elif entry[1] != schema_name:
-                raise McapLogError(f"{topic}: already registered with schema {entry[1]!r}, not {schema_name!r}")
-            if self._chunk_messages == 0:
-                self._chunk_opened = self._now()
-            try:
-                if self._fast is not None:
-                    self._append(entry[0], log_time, data, pub, sequence & 0xFFFFFFFF)
-                else:
-                    self._w.add_message(entry[0], log_time, data, pub, sequence & 0xFFFFFFFF)
-            except Exception as e:  # pragma: no cover - I/O failure
-                self._error = e
-                raise
-            self.message_count += 1
-            self._chunk_messages += 1
-            self._chunk_bytes += len(data) + _MESSAGE_OVERHEAD
-            if (self._chunk_bytes >= self.chunk_size_bytes
-                    or self._now() - self._chunk_opened >= self.max_chunk_interval_s):
-                self._end_chunk()
+        return data, log_time, pub
 
-    def _append(self, cid: int, log_time: int, data: bytes, pub: int, seq: int) -> None:
-        """Writer.add_message(cid, log_time, data, pub, seq) for a chunked writer, done in place.
+    def write_encoded(self, topic: str, schema_name: str, data: bytes, log_time_ns: int, sequence: int = 0,
+                      schema: Union[dict, bytes, str, None] = None) -> None:
+        """write(topic, schema_name, schema, data, log_time_ns, sequence=sequence) for encoded JSON bytes.
 
-        Same statistics updates, chunk time range and message index entries
-        in the same order, and the Message record as one pack + write
-        instead of seven RecordBuilder calls. Caller holds the lock.
+        The logging hot path: no type dispatch for the common case (bytes,
+        an int time); anything else goes through write() and its checks.
         """
-        st, cb = self._fast
-        if st.message_count == 0:
-            st.message_start_time = log_time
-        elif log_time < st.message_start_time:
-            st.message_start_time = log_time
-        if log_time > st.message_end_time:
-            st.message_end_time = log_time
-        st.channel_message_counts[cid] += 1
-        st.message_count += 1
-        if cb.num_messages == 0:
-            cb.message_start_time = log_time
-        elif log_time < cb.message_start_time:
-            cb.message_start_time = log_time
-        if log_time > cb.message_end_time:
-            cb.message_end_time = log_time
-        idx = cb.message_indices.get(cid)
-        if idx is None:
-            idx = cb.message_indices[cid] = _PackedMessageIndex(channel_id=cid, records=[])
-        buf = cb.record_writer._buffer
-        idx.records.append((log_time, buf.tell()))
-        cb.num_messages += 1
-        buf.write(_MESSAGE_HEAD.pack(_OP_MESSAGE, 22 + len(data), cid, seq, log_time, pub))
-        buf.write(data)
+        if data.__class__ is bytes and log_time_ns.__class__ is int and log_time_ns >= 0:
+            with self._lock:
+                self._put(topic, schema_name, schema, data, log_time_ns, log_time_ns, sequence)
+        else:
+            self.write(topic, schema_name, schema, data, log_time_ns, None, sequence)
+
+    def write_batch(self, topic: str, schema_name: str, items: Iterable[tuple[bytes, int, int]],
+                    schema: Union[dict, bytes, str, None] = None) -> None:
+        """write_encoded(topic, schema_name, data, log_time_ns, sequence) for each (data, log_time_ns,
+        sequence) in order, under one lock: the same records (and chunk boundaries) as one call each."""
+        with self._lock:
+            put = self._put
+            for data, log_time, sequence in items:
+                if data.__class__ is not bytes or log_time.__class__ is not int or log_time < 0:
+                    data, log_time, pub = self._coerce(topic, data, log_time, None)
+                    put(topic, schema_name, schema, data, log_time, pub, sequence)
+                else:
+                    put(topic, schema_name, schema, data, log_time, log_time, sequence)
+
+    def _put(self, topic: str, schema_name: str, schema: Union[dict, bytes, str, None], data: bytes,
+             log_time: int, pub: int, sequence: int) -> None:
+        """Append one encoded message; caller holds the lock.
+
+        With the fast path this is Writer.add_message for a chunked writer
+        done in place: the same statistics updates, chunk time range and
+        message index entries in the same order, and the Message record as
+        one pack + write instead of seven RecordBuilder calls.
+        """
+        if self._closed or self._error is not None:
+            self._check_open()
+        entry = self._channels.get(topic)
+        if entry is None:
+            entry = self._register(topic, schema_name, schema)
+        elif entry[1] != schema_name:
+            raise McapLogError(f"{topic}: already registered with schema {entry[1]!r}, not {schema_name!r}")
+        if self._chunk_messages == 0:
+            self._chunk_opened = self._now()
+        cid = entry[0]
+        fast = self._fast
+        try:
+            if fast is not None:
+                seq = sequence & 0xFFFFFFFF
+                st, cb = fast
+                if st.message_count == 0:
+                    st.message_start_time = log_time
+                elif log_time < st.message_start_time:
+                    st.message_start_time = log_time
+                if log_time > st.message_end_time:
+                    st.message_end_time = log_time
+                st.channel_message_counts[cid] += 1
+                st.message_count += 1
+                if cb.num_messages == 0:
+                    cb.message_start_time = log_time
+                elif log_time < cb.message_start_time:
+                    cb.message_start_time = log_time
+                if log_time > cb.message_end_time:
+                    cb.message_end_time = log_time
+                idx = cb.message_indices.get(cid)
+                if idx is None:
+                    idx = cb.message_indices[cid] = _PackedMessageIndex(channel_id=cid, records=[])
+                buf = cb.record_writer._buffer
+                idx.records.append((log_time, buf.tell()))
+                cb.num_messages += 1
+                buf.write(_MESSAGE_HEAD.pack(_OP_MESSAGE, 22 + len(data), cid, seq, log_time, pub))
+                buf.write(data)
+            else:
+                self._w.add_message(cid, log_time, data, pub, sequence & 0xFFFFFFFF)
+        except Exception as e:  # pragma: no cover - I/O failure
+            self._error = e
+            raise
+        self.message_count += 1
+        self._chunk_messages += 1
+        self._chunk_bytes += len(data) + _MESSAGE_OVERHEAD
+        if (self._chunk_bytes >= self.chunk_size_bytes
+                or self._now() - self._chunk_opened >= self.max_chunk_interval_s):
+            self._end_chunk()
 
     def write_message(self, topic: str, msg: "_messages.Message", log_time_ns: int,
                       publish_time_ns: Optional[int] = None) -> None:
         """write() for a protocol Message: schema name and schema from its class."""
-        self.write(topic, msg.schema_name, type(msg)._full_schema, msg, log_time_ns, publish_time_ns,
-                   sequence=msg.seq)
+        if publish_time_ns is None and isinstance(msg, _messages.Message):
+            self.write_encoded(topic, msg.schema_name, msg.encode(), log_time_ns, msg.seq, type(msg)._full_schema)
+        else:
+            self.write(topic, msg.schema_name, type(msg)._full_schema, msg, log_time_ns, publish_time_ns,
+                       sequence=msg.seq)
 
     def flush(self) -> None:
         """End the open chunk now and push it to the kernel."""

@@ -130,7 +130,9 @@ class Codec(typing.NamedTuple):
     enc/dec are the checked slow paths (conversions and error messages);
     fast is an inline expression over "{v}" that is true when the value is
     already wire-ready, so the compiled struct code skips the call. consts
-    holds the names that expression uses.
+    holds the names that expression uses. emit writes the source of the
+    byte-exact JSON text encoder (see _Emit); None: this field type has
+    none, its messages always take the checked path.
     """
 
     enc: Callable[[Any], Any]
@@ -138,6 +140,7 @@ class Codec(typing.NamedTuple):
     schema: dict
     fast: Optional[str] = None
     consts: dict = {}
+    emit: Optional[Callable[["_Emit", str], tuple[list[str], str]]] = None
 
 
 _INF = math.inf
@@ -166,6 +169,93 @@ def _nullable_expr(expr: str, nullable: bool) -> str:
     return f"({{v}} is None or ({expr}))" if nullable else f"({expr})"
 
 
+# --- fast text encoders ---------------------------------------------------
+#
+# Each message class also gets a generated encode() that writes the JSON text
+# itself (one f-string) instead of building the wire dict and running
+# json's encoder over it. It accepts only values the checked path would pass
+# through unchanged (exact float/int/str/bool/None, lists or tuples of them,
+# the exact nested class) -- plus numpy float64, which the checked path
+# turns into the same float -- and emits exactly the text json.dumps writes
+# for them: float.__repr__ / int.__repr__ for numbers (what json's C encoder
+# calls), json's own encode_basestring_ascii for strings. Anything else
+# (NaN, inf, a bound exceeded, a numpy array, a wrong type ...) makes it
+# return the checked path's result, errors included. tests/test_messages.py
+# compares the two on many random and edge values.
+
+from json.encoder import encode_basestring_ascii as _ascii_str  # noqa: E402  (the C function json uses)
+
+
+class _NotYet:
+    """Stands in for numpy.float64 in the generated code until one is seen (no numpy import here)."""
+
+
+_FAST_NS: list[dict] = []  # namespaces of the generated encoders (to learn numpy.float64 into)
+
+
+def _learn_float_type(c: type) -> None:
+    """Let the fast encoders accept this float subclass (numpy.float64) like a float."""
+    for ns in _FAST_NS:
+        ns["_F64"] = c
+
+
+class _Emit:
+    """Source builder for the fast encoders.
+
+    A codec's emit(E, v) returns (lines, expr): statements that check the
+    local variable v (and may rebind it, e.g. float64 -> float) and execute
+    E.FAIL when the value is not wire-ready, then expr, an f-string
+    replacement field body ("v!r", "_t3") that yields the value's JSON text.
+    """
+
+    FAIL = "return _FAIL_"
+
+    def __init__(self, ns: dict):
+        self.ns = ns
+        self.n = 0
+
+    def tmp(self) -> str:
+        self.n += 1
+        return f"_t{self.n}"
+
+    def const(self, value: Any) -> str:
+        self.n += 1
+        name = f"_k{self.n}"
+        self.ns[name] = value
+        return name
+
+
+def _fstring(parts: list[tuple[bool, str]]) -> str:
+    """f-string source from (is_expr, text) parts; literal text is JSON punctuation and key names."""
+    out = []
+    for is_expr, text in parts:
+        if is_expr:
+            out.append("{" + text + "}")
+        else:
+            if any(c in text for c in "'\\\n"):
+                raise TypeError(f"cannot put {text!r} in generated source")
+            out.append(text.replace("{", "{{").replace("}", "}}"))
+    return "f'" + "".join(out) + "'"
+
+
+def _indent(lines: list[str], n: int = 1) -> list[str]:
+    return ["    " * n + s for s in lines]
+
+
+def _with_null(emit, nullable: bool):
+    """Wrap a non-nullable emitter: None -> null first."""
+    if emit is None or not nullable:
+        return emit
+
+    def e(E: _Emit, v: str):
+        lines, expr = emit(E, v)
+        o = E.tmp()
+        return [f"if {v} is None:", f"    {o} = 'null'", "else:", *_indent(lines),
+                f"    {o} = {_fstring([(True, expr)])}"], o
+
+    return e
+
+
 def _number(nullable: bool, lo: Optional[float], hi: Optional[float]) -> Codec:
     def check_range(x: float) -> float:
         if lo is not None and x < lo:
@@ -188,6 +278,9 @@ def _number(nullable: bool, lo: Optional[float], hi: Optional[float]) -> Codec:
                 x = float(v)
             except (TypeError, ValueError, OverflowError):
                 raise _Bad(f"expected a number, got {type(v).__name__}") from None
+            c = v.__class__
+            if c.__name__ == "float64" and c.__module__ == "numpy" and _FAST_NS and _FAST_NS[0]["_F64"] is not c:
+                _learn_float_type(c)
         if not -_INF < x < _INF:
             if x != x and nullable:
                 return None
@@ -217,7 +310,15 @@ def _number(nullable: bool, lo: Optional[float], hi: Optional[float]) -> Codec:
     if hi is not None:
         schema["maximum"] = hi
     fast = _nullable_expr("{v}.__class__ is float and " + _bounds_expr(lo, hi, True), nullable)
-    return Codec(enc, dec, schema, fast)
+    bounds = _bounds_expr(lo, hi, True)
+
+    def emit(E: _Emit, v: str):
+        return [f"if {v}.__class__ is not float:",
+                f"    if {v}.__class__ is not _F64: {E.FAIL}",
+                f"    {v} = _float({v})",
+                f"if not ({bounds.format(v=v)}): {E.FAIL}"], f"{v}!r"
+
+    return Codec(enc, dec, schema, fast, emit=_with_null(emit, nullable))
 
 
 def _integer(nullable: bool, lo: Optional[float], hi: Optional[float]) -> Codec:
@@ -255,7 +356,12 @@ def _integer(nullable: bool, lo: Optional[float], hi: Optional[float]) -> Codec:
         schema["maximum"] = int(hi)
     b = _bounds_expr(lo, hi, False)
     fast = _nullable_expr("{v}.__class__ is int" + (f" and {b}" if b else ""), nullable)
-    return Codec(enc, dec, schema, fast)
+
+    def emit(E: _Emit, v: str):
+        bad = f"{v}.__class__ is not int" + (f" or not ({b.format(v=v)})" if b else "")
+        return [f"if {bad}: {E.FAIL}"], f"{v}!r"
+
+    return Codec(enc, dec, schema, fast, emit=_with_null(emit, nullable))
 
 
 def _boolean(nullable: bool) -> Codec:
@@ -274,7 +380,14 @@ def _boolean(nullable: bool) -> Codec:
         raise _Bad(f"expected boolean, got {_jtype(v)}")
 
     schema = {"type": ["boolean", "null"] if nullable else "boolean"}
-    return Codec(enc, dec, schema, _nullable_expr("{v} is True or {v} is False", nullable))
+
+    def emit(E: _Emit, v: str):
+        o = E.tmp()
+        return [f"if {v} is True:", f"    {o} = 'true'", f"elif {v} is False:", f"    {o} = 'false'",
+                "else:", f"    {E.FAIL}"], o
+
+    return Codec(enc, dec, schema, _nullable_expr("{v} is True or {v} is False", nullable),
+                 emit=_with_null(emit, nullable))
 
 
 def _string(nullable: bool, choices: Optional[tuple[str, ...]]) -> Codec:
@@ -304,7 +417,16 @@ def _string(nullable: bool, choices: Optional[tuple[str, ...]]) -> Codec:
         name = _uid("S")
         consts[name] = allowed
         expr += f" and {{v}} in {name}"
-    return Codec(enc, dec, schema, _nullable_expr(expr, nullable), consts)
+
+    def emit(E: _Emit, v: str):
+        o = E.tmp()
+        if choices:
+            texts = E.const({c: _ascii_str(c) for c in choices})
+            return [f"{o} = {texts}.get({v}) if {v}.__class__ is str else None",
+                    f"if {o} is None: {E.FAIL}"], o
+        return [f"if {v}.__class__ is not str: {E.FAIL}", f"{o} = _astr({v})"], o
+
+    return Codec(enc, dec, schema, _nullable_expr(expr, nullable), consts, emit=_with_null(emit, nullable))
 
 
 def _array(item: Codec, nullable: bool, length: Optional[int]) -> Codec:
@@ -375,7 +497,33 @@ def _array(item: Codec, nullable: bool, length: Optional[int]) -> Codec:
     if length is not None:
         schema["minItems"] = length
         schema["maxItems"] = length
-    return Codec(enc, dec, schema)
+
+    def emit(E: _Emit, v: str):
+        # A tuple gives the same wire list as a list (slow_enc: list(v)).
+        lines = [f"if {v}.__class__ is not list and {v}.__class__ is not tuple: {E.FAIL}"]
+        o = E.tmp()
+        if length:  # fixed length: unpacked, one f-string
+            xs = [E.tmp() for _ in range(length)]
+            lines += [f"if len({v}) != {length}: {E.FAIL}", f"{', '.join(xs)}, = {v}"]
+            exprs = []
+            for x in xs:
+                ls, e = item.emit(E, x)
+                lines += ls
+                exprs.append(e)
+            parts: list[tuple[bool, str]] = [(False, "[")]
+            for j, e in enumerate(exprs):
+                parts += [(False, "," if j else ""), (True, e)]
+            lines.append(f"{o} = {_fstring(parts + [(False, ']')])}")
+            return lines, o
+        if length is not None:
+            lines.append(f"if len({v}) != {length}: {E.FAIL}")
+        x, acc = E.tmp(), E.tmp()
+        ls, e = item.emit(E, x)
+        lines += [f"{acc} = []", f"for {x} in {v}:", *_indent(ls), f"    {acc}.append({_fstring([(True, e)])})",
+                  f"{o} = '[' + ','.join({acc}) + ']'"]
+        return lines, o
+
+    return Codec(enc, dec, schema, emit=_with_null(emit, nullable) if item.emit else None)
 
 
 def _mapping(value: Optional[Codec], nullable: bool) -> Codec:
@@ -411,7 +559,26 @@ def _mapping(value: Optional[Codec], nullable: bool) -> Codec:
     schema: dict[str, Any] = {"type": ["object", "null"] if nullable else "object"}
     if value is not None:
         schema["additionalProperties"] = value.schema
-    return Codec(enc, dec, schema)
+
+    def emit_typed(E: _Emit, v: str):
+        k, x, acc, o = E.tmp(), E.tmp(), E.tmp(), E.tmp()
+        ls, e = value.emit(E, x)  # type: ignore[union-attr]
+        return [f"if {v}.__class__ is not dict: {E.FAIL}", f"{acc} = []", f"for {k}, {x} in {v}.items():",
+                f"    if {k}.__class__ is not str: {E.FAIL}", *_indent(ls),
+                f"    {acc}.append({_fstring([(True, f'_astr({k})'), (False, ':'), (True, e)])})",
+                f"{o} = '{{' + ','.join({acc}) + '}}'"], o
+
+    def emit_any(E: _Emit, v: str):
+        # Free-form JSON: the checked conversion (string keys), then json's own encoder for the text.
+        o, f = E.tmp(), E.const(enc)
+        return [f"if {v}.__class__ is not dict: {E.FAIL}", "try:", f"    {o} = ''.join(_CENC({f}({v}), 0))",
+                f"except (_Bad, TypeError, ValueError): {E.FAIL}"], o
+
+    if value is None:
+        emit = emit_any
+    else:
+        emit = emit_typed if value.emit is not None else None
+    return Codec(enc, dec, schema, emit=_with_null(emit, nullable))
 
 
 def _nested(cls: type, nullable: bool) -> Codec:
@@ -440,7 +607,29 @@ def _nested(cls: type, nullable: bool) -> Codec:
     sub = dict(cls.json_schema_fragment())  # type: ignore[attr-defined]
     if nullable:
         sub = {"anyOf": [sub, {"type": "null"}]}
-    return Codec(enc, dec, sub)
+    return Codec(enc, dec, sub, emit=_with_null(_struct_emitter(cls), nullable))
+
+
+def _struct_emitter(cls: type):
+    """Inline emitter for a nested record (exact class only), or None if it has no plain fast form."""
+    codecs = cls._codecs  # type: ignore[attr-defined]
+    if getattr(cls, "_check_encoded", None) or any(c.emit is None or meta.get("omit_default")
+                                                     for _, c, meta in codecs):
+        return None
+
+    def emit(E: _Emit, v: str):
+        lines = [f"if {v}.__class__ is not {E.const(cls)}: {E.FAIL}"]
+        parts: list[tuple[bool, str]] = [(False, "{")]
+        for j, (name, c, _) in enumerate(codecs):
+            x = E.tmp()
+            ls, e = c.emit(E, x)
+            lines += [f"{x} = {v}.{name}", *ls]
+            parts += [(False, ("," if j else "") + _ascii_str(name) + ":"), (True, e)]
+        o = E.tmp()
+        lines.append(f"{o} = {_fstring(parts + [(False, '}')])}")
+        return lines, o
+
+    return emit
 
 
 def _unwrap_optional(hint: Any) -> tuple[Any, bool]:
@@ -493,6 +682,7 @@ class _Struct:
 
     __slots__ = ()
     _fields: ClassVar[tuple[str, ...]]
+    _codecs: ClassVar[tuple]  # (name, Codec, metadata) per field
     _schema_fragment: ClassVar[dict]
 
     def _enc_fields(self) -> dict:  # replaced per class
@@ -523,10 +713,12 @@ def _compiled(cls):
     enc_items: list[str] = []
     enc_omit: list[str] = []
     dec_body: list[str] = []
+    codecs = []
     for i, f in enumerate(dataclasses.fields(cls)):
         name = f.name
         meta = dict(f.metadata) if f.metadata else {}
         codec = _compile(hints[name], meta)
+        codecs.append((name, codec, meta))
         ns.update(codec.consts)
         ns[f"_e{i}"], ns[f"_d{i}"] = codec.enc, codec.dec
         schema = dict(codec.schema)
@@ -578,6 +770,7 @@ def _compiled(cls):
     cls._enc_fields = ns["_enc_fields"]
     cls._dec_fields = classmethod(ns["_dec_fields"])
     cls._fields = tuple(f.name for f in dataclasses.fields(cls))
+    cls._codecs = tuple(codecs)
     cls._schema_fragment = {"type": "object", "properties": props, "required": required}
     return cls
 
@@ -626,11 +819,29 @@ class Message(_Struct):
             raise MessageError(f"{self.schema_name}{e.path}: {e.reason}") from None
 
     def encode(self) -> bytes:
+        """The compact JSON bytes of this message (MessageError if a field is invalid).
+
+        Replaced per class by a generated text encoder (_fast_encoders) that
+        gives exactly these bytes; this checked form is its fallback.
+        """
+        return self._encode_checked()
+
+    def _encode_checked(self) -> bytes:
+        """The reference encoding: validated wire dict -> json's C encoder."""
         d = self.to_dict()
         try:
             return _dumps_ascii(d)
         except (TypeError, ValueError) as e:  # only free-form dicts (Command.args) get here
             raise MessageError(f"{self.schema_name}: cannot encode as JSON: {e}") from None
+
+    @classmethod
+    def json_bytes(cls, *args: Any, **fields: Any) -> bytes:
+        """cls(*args, **fields).encode(), without building the instance when the values are wire-ready.
+
+        For hot logging paths that only need the bytes (replaced per class
+        by a generated function with the class's own signature).
+        """
+        return cls(*args, **fields).encode()
 
     @classmethod
     def from_dict(cls, d: Any):
@@ -655,9 +866,96 @@ MESSAGE_TYPES: dict[str, type[Message]] = {}  # schema name -> class
 STREAM_TYPES: dict[str, type[Message]] = {}  # telemetry stream -> class
 
 
+_FAIL_ = object()
+_MISSING = object()
+
+
+def _fast_encoders(cls) -> None:
+    """Generate cls.encode and cls.json_bytes (see "fast text encoders" above).
+
+    Both run the same generated checks-and-f-string body over local
+    variables; when a value is not wire-ready the body returns _FAIL_ and
+    the caller returns the checked path's result (bytes or the same
+    MessageError), so the fast form can only be faster, never different.
+    """
+    codecs = cls._codecs
+    if _C_ENCODER is None or any(c.emit is None for _, c, _ in codecs):
+        return  # pragma: no cover - every current message type has a fast form
+    ns: dict[str, Any] = {"_FAIL_": _FAIL_, "_MISSING": _MISSING, "_Bad": _Bad, "_INF": _INF, "_F64": _NotYet,
+                          "_float": float, "_astr": _ascii_str, "_CENC": _C_ENCODER,
+                          "_SIMPLE": frozenset((bool, int, float, str, type(None))),
+                          "_chk": getattr(cls, "_check_encoded", None)}
+    E = _Emit(ns)
+    body: list[str] = []
+    parts: list[tuple[bool, str]] = [(False, "{")]
+    omitted: list[str] = []
+    check_dict: list[str] = []
+    first = True
+    for i, (name, c, meta) in enumerate(codecs):
+        v = f"v{i}"
+        ls, e = c.emit(E, v)
+        if meta.get("omit_default"):
+            # as _enc_fields: left out when equal to the default, appended after the other fields
+            ns[f"_def{i}"] = cls.__dataclass_fields__[name].default
+            omitted += [f"if {v}.__class__ not in _SIMPLE: {E.FAIL}", f"if {v} != _def{i}:", *_indent(ls),
+                        f"    _tail += {_fstring([(False, ',' + _ascii_str(name) + ':'), (True, e)])}"]
+            if ns["_chk"]:
+                omitted.append(f"    _d[{name!r}] = {v}")
+            continue
+        body += ls
+        parts += [(False, ("" if first else ",") + _ascii_str(name) + ":"), (True, e)]
+        check_dict.append(f"{name!r}: {v}")
+        first = False
+    if omitted:
+        body.append("_tail = ''")
+        if ns["_chk"]:
+            body.append("_d = {" + ", ".join(check_dict) + "}")
+        body += omitted
+        parts.append((True, "_tail"))
+    elif ns["_chk"]:
+        body.append("_d = {" + ", ".join(check_dict) + "}")
+    if ns["_chk"]:
+        body += ["try:", "    _chk(_d)", f"except _Bad: {E.FAIL}"]
+    body.append(f"return {_fstring(parts + [(False, '}')])}.encode()")
+    names = [n for n, _, _ in codecs]
+    fields = cls.__dataclass_fields__
+    sig = []
+    for i, n in enumerate(names):
+        f = fields[n]
+        if f.default is not dataclasses.MISSING:
+            ns[f"_sd{i}"] = f.default
+            sig.append(f"{n}=_sd{i}")
+        elif f.default_factory is not dataclasses.MISSING:
+            sig.append(f"{n}=_MISSING")
+        else:
+            sig.append(n)
+    src = ["def _text(" + ", ".join(f"v{i}" for i in range(len(names))) + "):", *_indent(body),
+           "def encode(self):",
+           "    t = _text(" + ", ".join(f"self.{n}" for n in names) + ")",
+           "    return _checked(self) if t is _FAIL_ else t",
+           "def json_bytes(" + ", ".join(sig) + "):"]
+    for i, n in enumerate(names):
+        if fields[n].default_factory is not dataclasses.MISSING:
+            ns[f"_fac{i}"] = fields[n].default_factory
+            src.append(f"    if {n} is _MISSING: {n} = _fac{i}()")
+    src += ["    t = _text(" + ", ".join(names) + ")",
+            "    return _cls(" + ", ".join(names) + ").encode() if t is _FAIL_ else t"]
+    ns["_checked"] = Message._encode_checked
+    ns["_cls"] = cls
+    code = "\n".join(src).replace(E.FAIL, "return _FAIL_")
+    exec(code, ns)
+    _FAST_NS.append(ns)
+    cls.encode = ns["encode"]
+    cls._fast_text = staticmethod(ns["_text"])  # field values -> bytes or _FAIL_ (tests look at which)
+    cls._fast_source = code
+    if "__post_init__" not in cls.__dict__:  # a __post_init__ may change values: build the instance
+        cls.json_bytes = staticmethod(ns["json_bytes"])
+
+
 def _message(schema_name: str, stream: Optional[str] = None):
     def wrap(cls):
         cls = _struct(cls)
+        _fast_encoders(cls)
         cls.schema_name = schema_name
         cls.stream = stream
         doc = (cls.__doc__ or "").strip().split("\n\n")[0].replace("\n", " ")
@@ -1153,6 +1451,26 @@ def pose_in_frame(t_ns: int, X: float, Y: float, psi: float, frame_id: str = "wo
     }
 
 
+def pose_in_frame_json(t_ns: int, X: float, Y: float, psi: float, frame_id: str = "world") -> bytes:
+    """The bytes _dumps_ascii(pose_in_frame(...)) gives, written directly (the HIL log's per-period pose).
+
+    Same float() conversions and sin/cos as pose_in_frame, float.__repr__
+    for the numbers as json does; anything unusual (non-finite, not a
+    float, a negative time, a non-str frame id) takes the checked path and
+    its MessageError.
+    """
+    if (t_ns.__class__ is int and t_ns >= 0 and frame_id.__class__ is str
+            and isinstance(X, float) and isinstance(Y, float) and isinstance(psi, float)):
+        x, y, h = float(X), float(Y), float(psi)
+        if -_INF < x < _INF and -_INF < y < _INF and -_INF < h < _INF:
+            h *= 0.5
+            sec, nsec = divmod(t_ns, 1_000_000_000)
+            return (f'{{"timestamp":{{"sec":{sec},"nsec":{nsec}}},"frame_id":{_ascii_str(frame_id)},"pose":'
+                    f'{{"position":{{"x":{x!r},"y":{y!r},"z":0.0}},'
+                    f'"orientation":{{"x":0.0,"y":0.0,"z":{math.sin(h)!r},"w":{math.cos(h)!r}}}}}}}').encode()
+    return _dumps_ascii(pose_in_frame(t_ns, X, Y, psi, frame_id))
+
+
 def frame_transform(
     t_ns: int, X: float, Y: float, psi: float,
     parent_frame_id: str = "world", child_frame_id: str = "base_link",
@@ -1193,7 +1511,7 @@ __all__ = [
     "CommandReply", "Command", "HilTruth", "CanFrame", "MESSAGE_TYPES", "STREAM_TYPES", "PHASES", "LEVELS",
     "VERBS", "message_type", "encode", "decode", "json_schema", "schema_name", "parse_json",
     "FOXGLOVE_SCHEMAS", "FOXGLOVE_POSE_IN_FRAME", "FOXGLOVE_FRAME_TRANSFORM", "FOXGLOVE_LOG",
-    "FOXGLOVE_LOG_LEVELS", "foxglove_time", "yaw_quaternion", "pose_in_frame", "frame_transform",
+    "FOXGLOVE_LOG_LEVELS", "foxglove_time", "yaw_quaternion", "pose_in_frame", "pose_in_frame_json", "frame_transform",
     "foxglove_log", "log_from_event", "example_messages", "JSON_SCHEMA_DIALECT", "SCHEMA_ENCODING", "MESSAGE_ENCODING",
 ]
 

@@ -326,3 +326,73 @@ def test_unfinished_file_written_by_an_open_writer(tmp_path):
     w.close()
     it, got, warns = _read_all(path)
     assert len(got) == 6 and it.finished and not warns
+
+
+def test_fast_write_paths_give_the_bytes_of_the_plain_mcap_api(tmp_path, monkeypatch):
+    """write_encoded / write_batch / write_message on the in-place fast path vs write() on mcap's own
+    add_message: the same file, byte for byte, through size- and time-bounded chunk ends."""
+    rng = random.Random(7)
+    ops = []
+    t = 1_000
+    for i in range(3000):
+        t += rng.choice([0, 1, 1000, 250_000, 3_000_000])
+        name = rng.choice(sorted(SAMPLES))
+        ops.append((rng.choice(["encoded", "message", "batch", "dict", "str"]), name, t, i))
+
+    def run(path, fast):
+        monkeypatch.setattr(McapLogWriter, "fast_path", fast)
+        now = [0.0]
+        w = McapLogWriter(path, chunk_size_bytes=20_000, max_chunk_interval_s=0.5, background_flush=False,
+                          clock=lambda: now[0])
+        assert (w._fast is not None) == fast
+        batch = []
+        for kind, name, t, i in ops:
+            now[0] = t * 1e-9
+            msg = SAMPLES[name]
+            topic = _topic_for(msg)
+            if not fast:  # the reference: one plain write() per record
+                w.write(topic, name, type(msg)._full_schema if kind == "message" else None, msg.encode(), t,
+                        sequence=msg.seq if kind == "message" else i)
+                continue
+            if kind != "batch" and batch:
+                w.write_batch(*batch[0][:2], [b[2:] for b in batch])
+                batch = []
+            if kind == "encoded":
+                w.write_encoded(topic, name, msg.encode(), t, i)
+            elif kind == "message":
+                w.write_message(topic, msg, t)
+            elif kind == "dict":
+                w.write(topic, name, None, msg.to_dict(), t, sequence=i)
+            elif kind == "str":
+                w.write_encoded(topic, name, msg.encode().decode(), t, i)  # not bytes: the checked path
+            else:
+                if batch and batch[0][0] != topic:
+                    w.write_batch(*batch[0][:2], [b[2:] for b in batch])
+                    batch = []
+                batch.append((topic, name, msg.encode(), t, i))
+        if batch:
+            w.write_batch(*batch[0][:2], [b[2:] for b in batch])
+        w.close()
+        return w.chunk_count
+
+    a, b = tmp_path / "plain.mcap", tmp_path / "fast.mcap"
+    ca, cb = run(a, False), run(b, True)
+    assert ca == cb > 20
+    assert a.read_bytes() == b.read_bytes()
+    assert summarize(b).statistics_match is True
+
+
+def test_write_encoded_and_batch_check_their_input(tmp_path):
+    w = McapLogWriter(tmp_path / "x.mcap", background_flush=False)
+    with pytest.raises(McapLogError, match="log_time_ns must be >= 0"):
+        w.write_encoded("a", "drift.Event", b"{}", -1)
+    with pytest.raises(McapLogError, match="must be a dict, Message or JSON bytes"):
+        w.write_batch("a", "drift.Event", [(b"{}", 1, 0), (3.5, 2, 1)])
+    w.write_encoded("a", "drift.Event", b"{}", 5)
+    with pytest.raises(McapLogError, match="already registered with schema 'drift.Event'"):
+        w.write_batch("a", "drift.State", [(b"{}", 6, 0)])
+    w.close()
+    with pytest.raises(McapLogError, match="writer is closed"):
+        w.write_encoded("a", "drift.Event", b"{}", 7)
+    it, got, _ = _read_all(tmp_path / "x.mcap", decode=False)
+    assert [(tp, t, d) for tp, _, t, d in got] == [("a", 1, b"{}"), ("a", 5, b"{}")]

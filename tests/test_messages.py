@@ -417,3 +417,165 @@ def test_foxglove_schema_layout():
         "timestamp", "parent_frame_id", "child_frame_id", "translation", "rotation"]
     assert list(m.FOXGLOVE_LOG["properties"]) == ["timestamp", "level", "message", "name", "file", "line"]
     assert [c["const"] for c in m.FOXGLOVE_LOG["properties"]["level"]["oneOf"]] == [0, 1, 2, 3, 4, 5]
+
+
+# --- fast text encoders: exactly the bytes of the checked path -------------
+#
+# Every message class's encode() is a generated text encoder; _encode_checked
+# is the reference (wire dict -> json's encoder). They must agree on every
+# input: the same bytes, or the same MessageError.
+
+EDGE_FLOATS = [0.0, -0.0, 1.0, -1.0, 0.1, -0.42, 1 / 3, 2.0 ** 53, 2.0 ** 53 + 2, 1e15, 1e16, 9.999999999999999e15,
+               1e-4, 1e-5, 1e-7, 1e22, 1e23, 1.7976931348623157e308, -1.7976931348623157e308, 5e-324, -5e-324,
+               2.2250738585072014e-308, 123456789.123456789, 0.30000000000000004, math.pi, 4.0e-320]
+JUNK = [math.nan, -math.nan, math.inf, -math.inf, None, True, False, 0, 1, -1, 7, 2 ** 63 - 1, 2 ** 63, -2 ** 63,
+        10 ** 30, "", "hold", "x\u00e9\u2028\"\\\x00", b"ab", bytearray(b"\x01"), [], [1.0], [0.0] * 4, (0.0,) * 4,
+        [0.0] * 5, [math.nan] * 4, [None] * 4, [1, 2, 3, 4], [True] * 4, {}, {"a": 1}, {1: 2}, {"a": math.nan},
+        {"a": [1, {"b": None}]}, np.float64(0.1), np.float64(math.nan), np.float32(0.1), np.int64(3), np.uint8(4),
+        np.bool_(True), np.array([0.5, 0.25, 0.0, 1.0]), np.zeros(4, dtype=np.float32), np.array(1.0),
+        np.array([1, 2, 3, 4]), m.Ref(1.0, 2.0, 3.0), m.Ref(math.nan, 0.0, 0.0), (1.0, 2.0, 3.0), object()]
+
+
+def _finite_floats(lo=None):
+    f = st.floats(allow_nan=False, allow_infinity=False, min_value=lo)
+    edge = [x for x in EDGE_FLOATS if lo is None or x >= lo]
+    return st.one_of(f, st.sampled_from(edge), st.sampled_from(edge).map(np.float64), f.map(np.float64))
+
+
+def _valid(hint, meta):
+    """A strategy of wire-ready values for a field (mostly what the fast path takes)."""
+    import typing
+
+    inner, nullable = m._unwrap_optional(hint)
+    origin = typing.get_origin(inner)
+    lo, hi = meta.get("min"), meta.get("max")
+    if inner is float:
+        s = _finite_floats(lo)
+    elif inner is int:
+        s = st.integers(int(lo) if lo is not None else -2 ** 70, int(hi) if hi is not None else 2 ** 70)
+    elif inner is bool:
+        s = st.booleans()
+    elif inner is str:
+        s = st.text(max_size=12)
+    elif origin is typing.Literal:
+        s = st.sampled_from(typing.get_args(inner))
+    elif origin is list:
+        (ih,) = typing.get_args(inner)
+        item = _valid(ih, {"min": meta.get("item_min"), "max": meta.get("item_max")})
+        n = meta.get("length")
+        s = st.lists(item, min_size=n or 0, max_size=n or 6)
+        s = st.one_of(s, s.map(tuple))
+    elif origin is dict:
+        _, vh = typing.get_args(inner)
+        if vh is typing.Any:
+            json_leaf = st.one_of(st.none(), st.booleans(), st.integers(), _finite_floats(), st.text(max_size=5))
+            v = st.recursive(json_leaf, lambda c: st.one_of(st.lists(c, max_size=3),
+                                                           st.dictionaries(st.text(max_size=4), c, max_size=3)),
+                             max_leaves=6)
+        else:
+            v = _valid(vh, {"min": meta.get("item_min"), "max": meta.get("item_max")})
+        s = st.dictionaries(st.text(max_size=6), v, max_size=4)
+    elif isinstance(inner, type) and issubclass(inner, m._Struct):
+        s = st.builds(inner, *[_valid(c_hint, c_meta) for c_hint, c_meta in _hints(inner)])
+    else:
+        raise AssertionError(hint)
+    return st.one_of(st.none(), s) if nullable else s
+
+
+def _hints(cls):
+    import dataclasses
+    import typing
+
+    h = typing.get_type_hints(cls)
+    return [(h[f.name], dict(f.metadata)) for f in dataclasses.fields(cls)]
+
+
+def _outcome(f):
+    try:
+        return ("bytes", f())
+    except MessageError as e:
+        return ("MessageError", str(e))
+    except Exception as e:  # noqa: BLE001 - whatever the checked path raises, the fast one must too
+        return (type(e).__name__, str(e))
+
+
+def _assert_same(cls, values: dict):
+    import dataclasses
+
+    msg = cls(**values)
+    want = _outcome(msg._encode_checked)
+    assert _outcome(msg.encode) == want, (cls.__name__, values)
+    fresh = dict(values)  # json_bytes builds nothing, but the fallback builds the message from these
+    assert _outcome(lambda: cls.json_bytes(**fresh)) == _outcome(lambda: cls(**values)._encode_checked())
+    return want[0] == "bytes", cls._fast_text(*(getattr(msg, f.name) for f in dataclasses.fields(cls)))
+
+
+CLASSES = sorted(m.MESSAGE_TYPES.values(), key=lambda c: c.schema_name)
+
+
+@settings(max_examples=400, deadline=None)
+@given(st.sampled_from(CLASSES), st.data())
+def test_fast_encoder_matches_checked_on_valid_values(cls, data):
+    import dataclasses
+
+    vals = {f.name: data.draw(_valid(h, meta), label=f.name)
+            for f, (h, meta) in zip(dataclasses.fields(cls), _hints(cls))}
+    if cls is m.CanFrame and data.draw(st.booleans(), label="consistent frame"):
+        vals.update(ext=False, rtr=False, err=data.draw(st.booleans()), id=data.draw(st.integers(0, 0x7FF)))
+        vals["data"] = data.draw(st.binary(max_size=8)).hex()
+        vals["dlc"] = len(vals["data"]) // 2
+    ok, fast = _assert_same(cls, vals)
+    if ok and cls is not m.CanFrame:
+        assert fast is not m._FAIL_  # wire-ready values really took the fast path (float64 included)
+
+
+@settings(max_examples=600, deadline=None)
+@given(st.sampled_from(sorted(SAMPLES)), st.data())
+def test_fast_encoder_matches_checked_on_edge_and_junk_values(name, data):
+    """One or two fields of a valid message replaced by edge values and junk of every kind."""
+    import dataclasses
+
+    base = SAMPLES[name]
+    cls = type(base)
+    vals = {f.name: getattr(base, f.name) for f in dataclasses.fields(cls)}
+    pool = st.one_of(st.sampled_from(JUNK), st.sampled_from(EDGE_FLOATS), _finite_floats(),
+                     st.lists(st.one_of(st.sampled_from(EDGE_FLOATS + JUNK[:16]), _finite_floats()),
+                              min_size=3, max_size=5))
+    for _ in range(data.draw(st.integers(1, 2))):
+        vals[data.draw(st.sampled_from(sorted(vals)))] = data.draw(pool)
+    _assert_same(cls, vals)
+
+
+@pytest.mark.parametrize("name", sorted(SAMPLES))
+def test_fast_encoder_is_taken_for_the_samples(name):
+    import dataclasses
+
+    msg = SAMPLES[name]
+    fast = type(msg)._fast_text(*(getattr(msg, f.name) for f in dataclasses.fields(type(msg))))
+    assert fast == msg._encode_checked() == msg.encode()
+
+
+def test_fast_encoder_edge_texts():
+    """The texts themselves, for the cases that differ between float printers."""
+    t = m.TorqueCmd(t_ns=0, seq=0, tau=[-0.0, 1e16, 5e-324, np.float64(1e-7)])
+    assert t.encode() == b'{"t_ns":0,"seq":0,"tau":[-0.0,1e+16,5e-324,1e-07]}' == t._encode_checked()
+    s = _state(beta_std=-0.0, u=None, phase="hold", safety_state="\u00e9\"")
+    assert s.encode() == s._encode_checked() and b'"beta_std":-0.0' in s.encode()
+    assert b'"safety_state":"\\u00e9\\""' in s.encode()
+    with pytest.raises(MessageError, match=r"beta_std: -1\.0 is below the minimum 0\.0"):
+        _state(beta_std=-1.0).encode()
+    with pytest.raises(MessageError, match=r"State\.u: non-finite"):
+        m.State.json_bytes(**{**{f: getattr(s, f) for f in m.State._fields}, "u": math.inf})
+    r = m.CommandReply(t_ns=1, seq=2, verb="arm", accepted=True, reason="ok")
+    assert r.encode() == b'{"t_ns":1,"seq":2,"verb":"arm","accepted":true,"reason":"ok"}' == r._encode_checked()
+    f = m.CanFrame.json_bytes(t_ns=1, seq=2, id=0x123, dlc=2, data=b"\xab\xcd", dir="rx", err=True)
+    assert f == m.CanFrame(1, 2, 0x123, 2, "abcd", "rx", err=True)._encode_checked()
+
+
+@settings(max_examples=400, deadline=None)
+@given(st.one_of(st.integers(-5, 2 ** 64), st.sampled_from(JUNK)),
+       *[st.one_of(_finite_floats(), st.sampled_from(EDGE_FLOATS + JUNK)) for _ in range(3)],
+       st.one_of(st.just("world"), st.text(max_size=6), st.sampled_from(JUNK)))
+def test_pose_in_frame_json_matches_the_dict_path(t_ns, X, Y, psi, frame_id):
+    assert _outcome(lambda: m.pose_in_frame_json(t_ns, X, Y, psi, frame_id)) == \
+        _outcome(lambda: m._dumps_ascii(m.pose_in_frame(t_ns, X, Y, psi, frame_id)))
