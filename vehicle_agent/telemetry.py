@@ -14,14 +14,27 @@ Two links with one interface (publish / poll_commands / stats / close):
 
 Why the shape:
 
-- ``publish`` never blocks the control loop. It stamps the per-stream
-  ``seq``, applies decimation and puts the message on a bounded queue that a
-  publisher thread drains (encoding happens there, not in the loop); when
-  the queue is full the message is dropped and counted. ``seq`` is stamped by
-  the link (the loop's value is ignored) *after* decimation and *before*
-  the queue, so a decimated stream has no seq gaps while a message dropped
-  here or anywhere downstream shows up as a gap at the recorder.
-  ``publish`` takes ownership of the message: do not mutate it afterwards.
+- ``publish`` never blocks the control loop and costs it as little as
+  possible: it stamps the per-stream ``seq``, applies decimation and appends
+  the message to a bounded deque (no lock, no encoding). When the deque is
+  full the *oldest* message is dropped and counted, so the link sends the
+  freshest state. ``seq`` is stamped by the link (the loop's value is
+  ignored) *after* decimation and *before* the buffer, so a decimated stream
+  has no seq gaps while a message dropped here or anywhere downstream shows
+  up as a gap at the recorder. ``publish`` takes ownership of the message:
+  do not mutate it afterwards.
+- One publisher thread drains the buffer in batches: it encodes and puts
+  everything that is waiting, then sleeps ``min_batch_interval_s`` before it
+  looks again, and when nothing is waiting it parks until the next
+  ``publish`` rings it (one lock release per batch, not per message). What
+  the loop pays for telemetry is mostly not ``publish`` itself but every time
+  the publisher thread wakes, takes the GIL and pushes into Zenoh while the
+  loop computes (a context switch, a GIL hand-off, cold caches; each Zenoh
+  put releases and re-takes the GIL), so the thread wakes at most once per
+  ``min_batch_interval_s``: at the nominal rate a period's messages leave
+  together right after the loop publishes them (no added latency), and a
+  loop that publishes faster than that gets batches instead of a wake-up per
+  message (bench/bench_loop_jitter.py measures both).
 - A command query is never held inside a Zenoh callback. The callback
   validates the payload and either rejects it at once (garbage, unknown
   verb, verb that does not match the key: a rejection reply, a counter,
@@ -59,7 +72,6 @@ import dataclasses
 import itertools
 import json
 import logging
-import queue
 import threading
 import time
 from collections import deque
@@ -98,6 +110,7 @@ class LinkConfig:
     config_file: Optional[str] = None
     decimation: dict[str, int] = field(default_factory=dict)
     queue_size: int = 4096
+    min_batch_interval_s: float = 0.002  # publisher thread wakes at most this often; keep below the control period
     reply_timeout_s: float = 0.5
     inbox_size: int = 256  # commands + heartbeats waiting for the loop
 
@@ -116,6 +129,8 @@ class LinkConfig:
                 raise LinkError(f"decimation[{stream!r}] must be an int >= 1, got {n!r}")
         if self.queue_size < 1 or self.inbox_size < 1:
             raise LinkError("queue_size and inbox_size must be >= 1")
+        if not 0 <= self.min_batch_interval_s <= 0.1:
+            raise LinkError(f"min_batch_interval_s must be in [0, 0.1] s, got {self.min_batch_interval_s!r}")
         if not self.reply_timeout_s > 0:
             raise LinkError(f"reply_timeout_s must be > 0, got {self.reply_timeout_s!r}")
         return self
@@ -439,11 +454,17 @@ def zenoh_config(cfg: LinkConfig):
 
 # --- the Zenoh link ---------------------------------------------------------
 
-_STOP = object()
-
-
 class AgentLink:
-    """Zenoh telemetry publisher and command server for one vehicle."""
+    """Zenoh telemetry publisher and command server for one vehicle.
+
+    Buffers (both bounded by cfg.queue_size, drop-oldest, counted):
+    ``_buf`` holds telemetry from the loop, (stream, msg, seq); only the loop
+    appends to it. ``_ctl`` holds what command handling sends: stamped
+    cmd_reply telemetry and query replies; the loop, the Zenoh callbacks and
+    the publisher thread (timeouts) append to it under ``_ctl_lock`` so that
+    cmd_reply seq order is send order. The publisher thread empties ``_ctl``
+    first (a ground station is waiting on those), then ``_buf``.
+    """
 
     def __init__(self, cfg: LinkConfig = LinkConfig(), clock_ns: Callable[[], int] = time.monotonic_ns):
         import zenoh
@@ -452,15 +473,23 @@ class AgentLink:
         self.vid = cfg.vehicle_id
         self._clock = clock_ns
         self._stamper = _Stamper(cfg.decimation)
-        self._q: "queue.SimpleQueue[Any]" = queue.SimpleQueue()
+        self._buf: deque[tuple[str, m.Message, int]] = deque()
+        self._ctl: deque[tuple] = deque()
+        self._ctl_lock = threading.Lock()
         self._cap = cfg.queue_size
         self._closed = False
+        # the doorbell: held while the publisher thread is awake; publish() releases it to wake a parked thread
+        self._bell = threading.Lock()
+        self._bell.acquire()
+        self._parked = False
         self.published: dict[str, int] = {s: 0 for s in keys.TELEMETRY_STREAMS}
         self.dropped: dict[str, int] = {s: 0 for s in keys.TELEMETRY_STREAMS}
         self.send_errors = 0
         self.encode_errors = 0
         self.reply_errors = 0
+        self.replies_dropped = 0
         self.queue_high_water = 0
+        self.batches = 0
         self.last_error = ""
         self.desk = CommandDesk(self.vid, clock_ns, cfg.reply_timeout_s, cfg.inbox_size,
                                 publish_reply=self._publish_reply, reject=self._send_rejection)
@@ -494,18 +523,29 @@ class AgentLink:
     # the loop's API
 
     def publish(self, msg: m.Message) -> None:
-        """Queue msg for publishing; never blocks. Drops (and counts) when the queue is full."""
+        """Buffer msg for publishing; never blocks. When the buffer is full the oldest message is dropped (counted)."""
         stream = _stream_of(msg)
         seq = self._stamper.stamp(stream)
         if seq is None:
             return
-        depth = self._q.qsize()
-        if self._closed or depth >= self._cap:
+        if self._closed:
             self.dropped[stream] += 1
             return
+        buf = self._buf
+        depth = len(buf)
+        if depth >= self._cap:
+            try:
+                old = buf.popleft()  # the publisher thread may have emptied it meanwhile
+            except IndexError:
+                pass
+            else:
+                self.dropped[old[0]] += 1
+                depth -= 1
+        buf.append((stream, msg, seq))
         if depth >= self.queue_high_water:
             self.queue_high_water = depth + 1
-        self._q.put((stream, msg, seq, None))
+        if self._parked:
+            self._ring()
 
     def poll_commands(self) -> list[PendingCommand]:
         """Commands and heartbeats received since the last call (answer each command with reply())."""
@@ -513,16 +553,17 @@ class AgentLink:
 
     def stats(self) -> dict:
         return _link_stats(self, send_errors=self.send_errors, encode_errors=self.encode_errors,
-                           reply_errors=self.reply_errors, queue_depth=self._q.qsize(),
-                           queue_high_water=self.queue_high_water, queue_size=self._cap, last_error=self.last_error)
+                           reply_errors=self.reply_errors, replies_dropped=self.replies_dropped,
+                           queue_depth=len(self._buf) + len(self._ctl), queue_high_water=self.queue_high_water,
+                           queue_size=self._cap, batches=self.batches, last_error=self.last_error)
 
     def close(self, timeout_s: float = 2.0) -> None:
-        """Refuse pending commands, flush what is queued (bounded), undeclare, close the session."""
+        """Refuse pending commands, flush what is buffered (bounded), undeclare, close the session."""
         if self._closed:
             return
         self.desk.close("link closing")
         self._closed = True
-        self._q.put(_STOP)
+        self._ring()
         self._thread.join(timeout=timeout_s)
         try:
             self._token.undeclare()
@@ -555,7 +596,9 @@ class AgentLink:
                 data = None
 
             def respond(reply: m.CommandReply, _q=query, _key=key) -> None:
-                self._q.put((None, reply, None, (_q, _key)))
+                with self._ctl_lock:
+                    self._push_ctl((None, reply, None, (_q, _key)))
+                self._ring()
 
             self.desk.on_query(verb, data, respond)
 
@@ -572,41 +615,89 @@ class AgentLink:
 
     def _publish_reply(self, reply: m.CommandReply, respond: Optional[Callable[[m.CommandReply], None]]) -> None:
         """An answer from the loop (or a timeout): stamp, publish on cmd_reply, answer the query."""
-        seq = self._stamper.stamp("cmd_reply", decimate=False)
-        reply = dataclasses.replace(reply, seq=seq)
-        if not self._closed:
-            self._q.put(("cmd_reply", reply, seq, None))  # replies are never dropped for queue depth
-        else:
-            self.dropped["cmd_reply"] += 1
+        with self._ctl_lock:  # stamp and append together: cmd_reply leaves in seq order whichever thread answers
+            seq = self._stamper.stamp("cmd_reply", decimate=False)
+            reply = dataclasses.replace(reply, seq=seq)
+            if not self._closed:
+                self._push_ctl(("cmd_reply", reply, seq, None))
+            else:
+                self.dropped["cmd_reply"] += 1
         if respond is not None:
             respond(reply)
+        self._ring()
 
     def _send_rejection(self, reply: m.CommandReply, respond: Callable[[m.CommandReply], None]) -> None:
         respond(reply)
 
+    def _push_ctl(self, item: tuple) -> None:
+        """Append to _ctl (caller holds _ctl_lock), dropping the oldest when full."""
+        if len(self._ctl) >= self._cap:
+            try:
+                old = self._ctl.popleft()
+            except IndexError:
+                pass
+            else:
+                if old[0] is not None:
+                    self.dropped[old[0]] += 1
+                else:
+                    self.replies_dropped += 1  # that ground station's get() times out instead
+        self._ctl.append(item)
+
+    def _ring(self) -> None:
+        """Wake the publisher thread if it is parked (a no-op otherwise)."""
+        self._parked = False
+        try:
+            self._bell.release()
+        except RuntimeError:  # already rung
+            pass
+
     # publisher thread
 
     def _run(self) -> None:
-        get = self._q.get
+        pause = self.cfg.min_batch_interval_s
+        buf, ctl = self._buf, self._ctl
         stopping_deadline = None
         while True:
-            try:
-                item = get(timeout=0.05)
-            except queue.Empty:
-                item = None
-            if item is _STOP:
-                stopping_deadline = time.monotonic() + 0.5
-                if self._q.empty():
-                    break
-                continue
-            if item is not None:
-                self._handle(item)
+            if not buf and not ctl and not self._closed:
+                # park until rung; _parked is set before the re-check so a publish() in between rings the bell
+                self._parked = True
+                if not buf and not ctl and not self._closed:
+                    self._bell.acquire(timeout=0.05)  # the timeout keeps desk.expire() going while idle
+                self._parked = False
+                self._bell.acquire(blocking=False)  # re-arm (a ring while awake leaves it released)
+            sent = self._drain()
             self.desk.expire()
-            if stopping_deadline is not None and (self._q.empty() or time.monotonic() > stopping_deadline):
-                break
+            if self._closed:
+                if stopping_deadline is None:
+                    stopping_deadline = time.monotonic() + 0.5
+                if (not buf and not ctl) or time.monotonic() > stopping_deadline:
+                    break
+            elif sent and pause > 0:
+                time.sleep(pause)  # let the next messages gather into one batch
+
+    def _drain(self) -> int:
+        """Send everything buffered, replies first; returns how many items were handled."""
+        n = 0
+        for dq in (self._ctl, self._buf):
+            k = len(dq)
+            items = []
+            try:
+                for _ in range(k):
+                    items.append(dq.popleft())
+            except IndexError:  # publish() dropped the oldest meanwhile
+                pass
+            for item in items:
+                self._handle(item)
+            n += len(items)
+        if n:
+            self.batches += 1
+        return n
 
     def _handle(self, item: tuple) -> None:
-        stream, msg, seq, query = item
+        if len(item) == 4:
+            stream, msg, seq, query = item
+        else:
+            (stream, msg, seq), query = item, None
         if query is not None:
             q, key = query
             try:
