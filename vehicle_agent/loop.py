@@ -111,21 +111,20 @@ class Agent:
 
     def _measure(self, t: float) -> Measurements:
         st = self.io.driver.status
-        fresh = [s.fb_t is not None and t - s.fb_t <= self.cfg.feedback_fresh_s and math.isfinite(s.omega)
-                 for s in st]
-        omega = tuple(s.omega if f else math.nan for s, f in zip(st, fresh))
+        fresh_s, isfinite, nan = self.cfg.feedback_fresh_s, math.isfinite, math.nan
+        omega = tuple([s.omega if (s.fb_t is not None and t - s.fb_t <= fresh_s and isfinite(s.omega)) else nan
+                       for s in st])
         p = self.cfg.params
         # u = R_w * mean wheel speed: the y_i r terms cancel over a symmetric car
-        good = [w for w in omega if math.isfinite(w)]
+        good = [w for w in omega if isfinite(w)]
         u = p.Rw * sum(good) / len(good) if len(good) == 4 else self.meas.u
         imu = self.io.imu
         if imu.sample is not None and imu.t is not None and t - imu.t <= self.limits.imu_timeout:
             gz = imu.sample.gyro[2]
             ax, ay = imu.sample.accel[0], imu.sample.accel[1]
         else:
-            gz = ax = ay = math.nan
-        tau = tuple(s.tau_meas if s.tau_t is not None and t - s.tau_t <= self.cfg.feedback_fresh_s else math.nan
-                    for s in st)
+            gz = ax = ay = nan
+        tau = tuple([s.tau_meas if s.tau_t is not None and t - s.tau_t <= fresh_s else nan for s in st])
         return Measurements(u=u, r=gz - self.gyro_bias if math.isfinite(gz) else self.meas.r,
                             ax=ax, ay=ay, gyro_z=gz, omega=omega, tau_meas=tau)
 
@@ -239,8 +238,8 @@ class Agent:
         inp = safety.SafetyInputs(
             t=t, tau_request=tau_req, link_alive_t=self.link_t, imu_last_valid_t=io.imu.t,
             imu_counter_jump=jump, imu_checksum_errors=cks,
-            motor_error=tuple(s.axis_error for s in st), motor_hb_t=tuple(s.hb_t for s in st),
-            axis_closed_loop=tuple(s.closed_loop for s in st),
+            motor_error=tuple([s.axis_error for s in st]), motor_hb_t=tuple([s.hb_t for s in st]),
+            axis_closed_loop=tuple([s.closed_loop for s in st]),
             r=m.r, beta_est=beta_s,
             speed=(math.hypot(e.u, e.v) if e is not None else (abs(m.u) if math.isfinite(m.u) else 0.0)),
             estop=estop_now, estop_source=estop_src, commands=tuple(verbs),

@@ -306,6 +306,37 @@ def _err_code(x: Any) -> int:
     return x
 
 
+def _inputs_exact(i: "SafetyInputs") -> bool:
+    """True if SafetyInputs.__post_init__ would leave every field as it is (the control loop's
+    case: floats, 4-tuples of exact types, bools), so it can skip converting them one by one."""
+    tau, me, hb, cl, cmds, n = (i.tau_request, i.motor_error, i.motor_hb_t, i.axis_closed_loop, i.commands,
+                                i.imu_checksum_errors)
+    lt, it = i.link_alive_t, i.imu_last_valid_t
+    if not (i.t.__class__ is float and i.r.__class__ is float and i.beta_est.__class__ is float
+            and i.speed.__class__ is float and (lt is None or lt.__class__ is float)
+            and (it is None or it.__class__ is float) and n.__class__ is int and n >= 0
+            and i.estop.__class__ is bool and i.shutdown.__class__ is bool and i.imu_counter_jump.__class__ is bool
+            and tau.__class__ is tuple and me.__class__ is tuple and hb.__class__ is tuple and cl.__class__ is tuple
+            and cmds.__class__ is tuple and len(tau) == 4 and len(me) == 4 and len(hb) == 4 and len(cl) == 4):
+        return False
+    for x in tau:
+        if x.__class__ is not float:
+            return False
+    for x in me:
+        if x.__class__ is not int or x < 0:
+            return False
+    for x in hb:
+        if x is not None and x.__class__ is not float:
+            return False
+    for x in cl:
+        if x.__class__ is not bool:
+            return False
+    for x in cmds:
+        if x.__class__ is not str:
+            return False
+    return True
+
+
 @dataclass(frozen=True)
 class SafetyInputs:
     """Everything the supervisor looks at in one control step.
@@ -349,6 +380,8 @@ class SafetyInputs:
     shutdown: bool = False
 
     def __post_init__(self) -> None:
+        if _inputs_exact(self):
+            return  # every field already is what the conversions below would make of it
         s = object.__setattr__
         try:
             s(self, "t", float(self.t))
@@ -466,6 +499,14 @@ def _fmt_age(a: float) -> str:
 
 
 def _motor_problem(inp: SafetyInputs, lim: SafetyLimits) -> Optional[str]:
+    t, hb, err, limit = inp.t, inp.motor_hb_t, inp.motor_error, lim.motor_hb_timeout + _T_EPS
+    isfinite = math.isfinite
+    for i in range(4):  # the usual answer, quickly: no error and every heartbeat fresh (as _age below)
+        ts = hb[i]
+        if err[i] or ts is None or not isfinite(ts) or t - ts > limit:
+            break
+    else:
+        return None
     bad = []
     for i, w in enumerate(WHEELS):
         if inp.motor_error[i]:
@@ -541,11 +582,19 @@ def _clamp(x: float, m: float) -> float:
 
 def _rate_limited(prev: Vec4, req: Vec4, dt: float, lim: SafetyLimits) -> Vec4:
     d = lim.rate_max * dt
+    m = lim.tau_max
     out = []
-    for p, q in zip(prev, req):
-        target = _clamp(q, lim.tau_max)
-        out.append(_clamp(p + _clamp(target - p, d), lim.tau_max))
+    for p, q in zip(prev, req):  # _clamp(p + _clamp(_clamp(q, m) - p, d), m), written out
+        target = m if q > m else (-m if q < -m else q)
+        x = target - p
+        x = p + (d if x > d else (-d if x < -d else x))
+        out.append(m if x > m else (-m if x < -m else x))
     return tuple(out)  # type: ignore[return-value]
+
+
+def _finite4(v: Vec4) -> bool:
+    isfinite = math.isfinite
+    return isfinite(v[0]) and isfinite(v[1]) and isfinite(v[2]) and isfinite(v[3])
 
 
 def _ramp(prev: Vec4, t_prev: Optional[float], t: float, deadline: float, lim: SafetyLimits) -> Vec4:
@@ -580,7 +629,11 @@ class _Work:
         d = self.__dict__
         kw = {n: d[n] for n in _SUP_FIELDS}
         kw["t"], kw["tau"] = t, tau
-        return SupervisorState(**kw)
+        # SupervisorState(**kw), filled the way copy and pickle rebuild an instance: it has no
+        # __post_init__, so its frozen __init__ would only set these same fields one by one
+        new = object.__new__(SupervisorState)
+        new.__dict__.update(kw)
+        return new
 
     def go(self, to: State, reason: str, kind: str, verb: Optional[str] = None) -> None:
         self.events.append(Event(self.now, self.state, to, reason, kind, verb))
@@ -672,9 +725,9 @@ def step(sup: SupervisorState, inp: SafetyInputs, limits: SafetyLimits) -> tuple
             why = _closed_loop_problem(w, inp, lim)
         if why is not None:
             w.go(State.FAULTED, f"motor controller: {why}", Kind.MOTOR)
-    if w.state in (State.ARMED, State.RUNNING) and not all(math.isfinite(x) for x in inp.tau_request):
+    if w.state in (State.ARMED, State.RUNNING) and not _finite4(inp.tau_request):
         w.go(State.FAULTED, f"non-finite torque request {inp.tau_request}", Kind.TORQUE)
-    elif w.state is State.STOPPING and not all(math.isfinite(x) for x in inp.tau_request):
+    elif w.state is State.STOPPING and not _finite4(inp.tau_request):
         w.begin_stop(State.FAULTED, w.stop_deadline, f"non-finite torque request {inp.tau_request}",
                      Kind.TORQUE)
 
