@@ -167,6 +167,10 @@ class McapLogWriter:
         )
         self._w.start(profile=profile, library=library)
         self._fast = _writer_internals(self._w) if McapLogWriter.fast_path else None
+        # fast path, open chunk: index records per channel, log time range (see _sync_fast), record buffer
+        self._recs: dict[int, list] = {}
+        self._tmin = self._tmax = 0
+        self._buf = self._fast[1].record_writer._buffer if self._fast else None
         self._schema_ids: dict[tuple[str, bytes], int] = {}
         self._channels: dict[str, tuple[int, str]] = {}  # topic -> (channel id, schema name)
         self._chunk_bytes = 0
@@ -210,7 +214,7 @@ class McapLogWriter:
         """
         data, log_time, pub = self._coerce(topic, message, log_time_ns, publish_time_ns)
         with self._lock:
-            self._put(topic, schema_name, schema, data, log_time, pub, sequence)
+            self._put(topic, schema_name, schema, ((data, log_time, sequence),), pub)
 
     @staticmethod
     def _coerce(topic: str, message: Any, log_time_ns: Any, publish_time_ns: Any) -> tuple[bytes, int, int]:
@@ -244,84 +248,107 @@ class McapLogWriter:
         """write(topic, schema_name, schema, data, log_time_ns, sequence=sequence) for encoded JSON bytes.
 
         The logging hot path: no type dispatch for the common case (bytes,
-        an int time); anything else goes through write() and its checks.
+        an int time); anything else goes through write()'s checks.
         """
         if data.__class__ is bytes and log_time_ns.__class__ is int and log_time_ns >= 0:
             with self._lock:
-                self._put(topic, schema_name, schema, data, log_time_ns, log_time_ns, sequence)
+                self._put(topic, schema_name, schema, ((data, log_time_ns, sequence),))
         else:
             self.write(topic, schema_name, schema, data, log_time_ns, None, sequence)
 
     def write_batch(self, topic: str, schema_name: str, items: Iterable[tuple[bytes, int, int]],
                     schema: Union[dict, bytes, str, None] = None) -> None:
         """write_encoded(topic, schema_name, data, log_time_ns, sequence) for each (data, log_time_ns,
-        sequence) in order, under one lock: the same records (and chunk boundaries) as one call each."""
+        sequence) in order, under one lock: the same records (and chunk ends) as one call each."""
         with self._lock:
-            put = self._put
-            for data, log_time, sequence in items:
-                if data.__class__ is not bytes or log_time.__class__ is not int or log_time < 0:
-                    data, log_time, pub = self._coerce(topic, data, log_time, None)
-                    put(topic, schema_name, schema, data, log_time, pub, sequence)
-                else:
-                    put(topic, schema_name, schema, data, log_time, log_time, sequence)
+            self._put(topic, schema_name, schema, items)
 
-    def _put(self, topic: str, schema_name: str, schema: Union[dict, bytes, str, None], data: bytes,
-             log_time: int, pub: int, sequence: int) -> None:
-        """Append one encoded message; caller holds the lock.
+    def _put(self, topic: str, schema_name: str, schema: Union[dict, bytes, str, None],
+             items: Iterable[tuple[Any, Any, int]], pub: Optional[int] = None) -> None:
+        """Append (data, log_time, sequence) messages to topic; caller holds the lock.
 
-        With the fast path this is Writer.add_message for a chunked writer
-        done in place: the same statistics updates, chunk time range and
-        message index entries in the same order, and the Message record as
-        one pack + write instead of seven RecordBuilder calls.
+        pub: the publish time of a single message (None: each message's log
+        time). Items that are not (bytes, int >= 0) go through write()'s
+        checks first.
+
+        The fast path is Writer.add_message for a chunked writer done in
+        place: the Message record as one pack + write, its message index
+        entry, and the statistics and chunk time range -- those kept here
+        per open chunk and handed to mcap's objects when the chunk ends
+        (_sync_fast), in the order add_message would have made them.
         """
         if self._closed or self._error is not None:
             self._check_open()
         entry = self._channels.get(topic)
-        if entry is None:
-            entry = self._register(topic, schema_name, schema)
-        elif entry[1] != schema_name:
+        if entry is not None and entry[1] != schema_name:
             raise McapLogError(f"{topic}: already registered with schema {entry[1]!r}, not {schema_name!r}")
-        if self._chunk_messages == 0:
-            self._chunk_opened = self._now()
-        cid = entry[0]
         fast = self._fast
-        try:
-            if fast is not None:
-                seq = sequence & 0xFFFFFFFF
-                st, cb = fast
-                if st.message_count == 0:
-                    st.message_start_time = log_time
-                elif log_time < st.message_start_time:
-                    st.message_start_time = log_time
-                if log_time > st.message_end_time:
-                    st.message_end_time = log_time
-                st.channel_message_counts[cid] += 1
-                st.message_count += 1
-                if cb.num_messages == 0:
-                    cb.message_start_time = log_time
-                elif log_time < cb.message_start_time:
-                    cb.message_start_time = log_time
-                if log_time > cb.message_end_time:
-                    cb.message_end_time = log_time
-                idx = cb.message_indices.get(cid)
-                if idx is None:
-                    idx = cb.message_indices[cid] = _PackedMessageIndex(channel_id=cid, records=[])
-                buf = cb.record_writer._buffer
-                idx.records.append((log_time, buf.tell()))
-                cb.num_messages += 1
-                buf.write(_MESSAGE_HEAD.pack(_OP_MESSAGE, 22 + len(data), cid, seq, log_time, pub))
-                buf.write(data)
+        now = self._now
+        for data, log_time, sequence in items:
+            if data.__class__ is bytes and log_time.__class__ is int and log_time >= 0:
+                p = log_time if pub is None else pub
             else:
-                self._w.add_message(cid, log_time, data, pub, sequence & 0xFFFFFFFF)
-        except Exception as e:  # pragma: no cover - I/O failure
-            self._error = e
-            raise
-        self.message_count += 1
-        self._chunk_messages += 1
-        self._chunk_bytes += len(data) + _MESSAGE_OVERHEAD
-        if (self._chunk_bytes >= self.chunk_size_bytes
-                or self._now() - self._chunk_opened >= self.max_chunk_interval_s):
-            self._end_chunk()
+                data, log_time, p = self._coerce(topic, data, log_time, pub)
+            if entry is None:  # registered at its first message, as before (the records sit in the chunk)
+                entry = self._register(topic, schema_name, schema)
+            cid = entry[0]
+            n = self._chunk_messages
+            if n == 0:
+                self._chunk_opened = now()
+            try:
+                if fast is not None:
+                    head = _MESSAGE_HEAD.pack(_OP_MESSAGE, 22 + len(data), cid, sequence & 0xFFFFFFFF, log_time, p)
+                    recs = self._recs.get(cid)
+                    if recs is None:
+                        recs = self._recs[cid] = []
+                        fast[1].message_indices[cid] = _PackedMessageIndex(channel_id=cid, records=recs)
+                    if n == 0:
+                        self._tmin = self._tmax = log_time
+                    elif log_time < self._tmin:
+                        self._tmin = log_time
+                    elif log_time > self._tmax:
+                        self._tmax = log_time
+                    buf = self._buf
+                    recs.append((log_time, buf.tell()))
+                    buf.write(head)
+                    buf.write(data)
+                else:
+                    self._w.add_message(cid, log_time, data, p, sequence & 0xFFFFFFFF)
+            except Exception as e:  # pragma: no cover - I/O failure
+                self._error = e
+                raise
+            self.message_count += 1
+            self._chunk_messages = n + 1
+            self._chunk_bytes += len(data) + _MESSAGE_OVERHEAD
+            if self._chunk_bytes >= self.chunk_size_bytes or now() - self._chunk_opened >= self.max_chunk_interval_s:
+                self._end_chunk()
+
+    def _sync_fast(self) -> None:
+        """Give mcap's Statistics and ChunkBuilder what add_message would have for the open chunk's messages.
+
+        Caller holds the lock, right before mcap ends the chunk. Per-channel
+        counts come from the index records (one per message), in the chunk's
+        first-appearance order, so the Statistics record lists channels in the
+        order add_message would have.
+        """
+        if self._fast is None or not self._recs:
+            return
+        recs_by_cid, self._recs = self._recs, {}  # synced once, even if mcap then fails
+        n = sum(len(r) for r in recs_by_cid.values())
+        st, cb = self._fast
+        lo, hi = self._tmin, self._tmax
+        if st.message_count == 0 or lo < st.message_start_time:
+            st.message_start_time = lo
+        if hi > st.message_end_time:
+            st.message_end_time = hi
+        st.message_count += n
+        counts = st.channel_message_counts
+        for cid, recs in recs_by_cid.items():
+            counts[cid] += len(recs)
+        cb.num_messages += n
+        cb.message_start_time = lo
+        if hi > cb.message_end_time:
+            cb.message_end_time = hi
 
     def write_message(self, topic: str, msg: "_messages.Message", log_time_ns: int,
                       publish_time_ns: Optional[int] = None) -> None:
@@ -360,6 +387,7 @@ class McapLogWriter:
             try:
                 if self._chunk_messages:
                     self.chunk_count += 1
+                self._sync_fast()
                 self._w.finish()
                 self._file.flush()
                 if self._fsync:
@@ -407,6 +435,7 @@ class McapLogWriter:
     def _end_chunk(self) -> None:
         """Caller holds the lock (or is __init__)."""
         try:
+            self._sync_fast()
             if hasattr(self._w, "flush"):  # mcap >= 1.2: ends the chunk and flushes the stream
                 self._w.flush()
             else:  # pragma: no cover - older mcap
@@ -421,6 +450,8 @@ class McapLogWriter:
             self.chunk_count += 1
         self._chunk_messages = 0
         self._chunk_bytes = 0
+        if self._fast is not None:
+            self._buf = self._fast[1].record_writer._buffer  # mcap starts a fresh buffer per chunk
 
     def _flusher(self) -> None:
         period = min(0.1, self.max_chunk_interval_s / 4)

@@ -337,7 +337,8 @@ def test_fast_write_paths_give_the_bytes_of_the_plain_mcap_api(tmp_path, monkeyp
     for i in range(3000):
         t += rng.choice([0, 1, 1000, 250_000, 3_000_000])
         name = rng.choice(sorted(SAMPLES))
-        ops.append((rng.choice(["encoded", "message", "batch", "dict", "str"]), name, t, i))
+        late = rng.choice([0, 0, 0, 2_000_000, 900_000_000])  # out-of-order log times: the time ranges
+        ops.append((rng.choice(["encoded", "message", "batch", "dict", "str"]), name, max(0, t - late), i))
 
     def run(path, fast):
         monkeypatch.setattr(McapLogWriter, "fast_path", fast)
@@ -347,6 +348,9 @@ def test_fast_write_paths_give_the_bytes_of_the_plain_mcap_api(tmp_path, monkeyp
         assert (w._fast is not None) == fast
         batch = []
         for kind, name, t, i in ops:
+            if batch and t * 1e-9 != now[0]:  # a batch is written at the clock its messages came at
+                w.write_batch(*batch[0][:2], [b[2:] for b in batch])
+                batch = []
             now[0] = t * 1e-9
             msg = SAMPLES[name]
             topic = _topic_for(msg)
