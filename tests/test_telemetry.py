@@ -11,7 +11,10 @@ What is checked:
   never handed to the loop;
 - heartbeats arrive as Command(verb="heartbeat") and are never replied to;
 - publish() never blocks: with the publisher thread stalled, or the session
-  closed under it, each call returns in < 1 ms and the overflow is counted.
+  closed under it, each call returns in < 1 ms and the overflow is counted;
+  a full buffer drops its oldest messages, the rest leave in seq order;
+- the publisher thread drains a burst in batches (not a wake-up per message)
+  and close() flushes what is buffered.
 Every wait is bounded.
 """
 from __future__ import annotations
@@ -189,6 +192,8 @@ def test_link_config_validation():
         LocalLink(LinkConfig(decimation={"state": 0}))
     with pytest.raises(LinkError, match="mode"):
         LocalLink(LinkConfig(mode="satellite"))
+    with pytest.raises(LinkError, match="min_batch_interval_s"):
+        LocalLink(LinkConfig(min_batch_interval_s=-0.001))
 
 
 def test_encode_with_seq_keeps_field_order_and_validates():
@@ -357,3 +362,51 @@ def test_publish_never_blocks_when_the_publisher_is_stalled_or_the_session_close
     link.publish(EX["drift.TorqueCmd"])  # after close: dropped and counted, never an error
     assert time.perf_counter() - t0 < 1e-3
     assert link.stats()["dropped"]["torque_cmd"] >= 1
+
+
+def test_full_buffer_drops_the_oldest_and_the_rest_leave_in_seq_order():
+    port = free_port()
+    link = AgentLink(LinkConfig(vehicle_id="car0", listen=(f"tcp/127.0.0.1:{port}",), queue_size=64))
+    release = threading.Event()
+    entered = threading.Event()
+    sent: list[int] = []
+
+    def capture(stream: str, payload: bytes) -> None:
+        entered.set()
+        release.wait(10)  # the first put stalls until the burst is over
+        sent.append(json.loads(payload)["seq"])
+
+    link._put = capture  # type: ignore[method-assign]
+    try:
+        st = EX["drift.State"]
+        link.publish(st)  # seq 0: taken by the publisher thread, stalled in put
+        assert entered.wait(2)
+        for _ in range(500):  # seq 1..500 into a 64-deep buffer
+            link.publish(st)
+        assert link.stats()["dropped"]["state"] == 500 - 64
+    finally:
+        release.set()
+    assert wait_until(lambda: len(sent) == 65, 5)
+    assert sent == [0] + list(range(437, 501))  # the newest 64 survive, in order
+    link.close()
+    assert link.stats()["published"]["state"] == 65
+
+
+def test_a_burst_is_sent_in_a_few_batches_and_close_flushes_it(agent):
+    link, gs = agent
+    got: list[int] = []
+    sub = gs.declare_subscriber(keys.telemetry_key("car0", "torque_cmd"),
+                                lambda s: got.append(m.TorqueCmd.decode(s.payload.to_bytes()).seq))
+    assert wait_until(lambda: any(r.ok for r in gs.liveliness().get(keys.alive_key("car0", "agent"), timeout=1.0)), 5)
+    time.sleep(0.2)
+    before = link.stats()["batches"]
+    tc = EX["drift.TorqueCmd"]
+    for _ in range(300):  # one loop-side burst: one wake-up, not one per message
+        link.publish(tc)
+    link.close()  # flushes what is still buffered before undeclaring
+    st = link.stats()
+    assert st["published"]["torque_cmd"] == 300 and st["dropped_total"] == 0 and st["queue_depth"] == 0
+    assert 1 <= st["batches"] - before <= 10, st["batches"] - before
+    assert wait_until(lambda: len(got) == 300, 5)
+    assert got == list(range(300))
+    sub.undeclare()
