@@ -140,6 +140,7 @@ class LockstepRun:
                                         imu=ImuEmuConfig.mode(rc.imu, rc.imu_latency_s)), self.car_bus)
         p = rc.params
         driver = ODriveDriver(gear_ratio=p.gear_ratio, wheel_dir=p.wheel_dir, wheel_tau_max=p.tau_max)
+        self._tap_t, self._tap_ns = math.nan, 0
         self.io = CanIO(self.agent_bus, driver, tap=self._tap if (self.log and rc.log_frames) else None)
         self.link = LockstepLink(self._on_publish, self._on_command,
                                  clock_ns=lambda: int(round(self.clock.now() * 1e9)), vehicle_id=rc.vehicle_id)
@@ -156,7 +157,9 @@ class LockstepRun:
         self.injector = FaultInjector(self, rc.faults)
 
     def _tap(self, t: float, aid: int, data: bytes, d: str, err: bool) -> None:
-        self.log.can_frame(int(round(t * 1e9)), aid, data, d, err)
+        if t != self._tap_t:  # every frame of a poll or a send shares its t: convert once
+            self._tap_t, self._tap_ns = t, int(round(t * 1e9))
+        self.log.can_frame(self._tap_ns, aid, data, d, err)
 
     def _on_command(self, c: msg.Command) -> None:
         if self.log:

@@ -100,7 +100,8 @@ class VirtualCar:
         send, Message = self.bus.send, can.Message
         for aid, data in frames:
             try:
-                send(Message(arbitration_id=aid, data=data, is_extended_id=False), timeout=0.0)
+                # Message(arbitration_id=aid, data=data, is_extended_id=False), positionally (cheaper)
+                send(Message(0.0, aid, False, False, False, None, len(data), data), timeout=0.0)
                 self.tx += 1
             except can.CanError:
                 self.tx_dropped += 1

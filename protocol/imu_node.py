@@ -421,6 +421,14 @@ def clamp_axes(xyz: Iterable[float], lsb: float) -> tuple[tuple[float, float, fl
     rather than refusing to send.
     """
     lo, hi = _RAW_MIN * lsb, _RAW_MAX * lsb
+    if xyz.__class__ is tuple and len(xyz) == 3:
+        x, y, z = xyz
+        if x.__class__ is float and y.__class__ is float and z.__class__ is float:
+            # min(max(v, lo), hi) written out (NaN passes through and counts as clipped, as below)
+            cx = lo if x < lo else (hi if x > hi else x)
+            cy = lo if y < lo else (hi if y > hi else y)
+            cz = lo if z < lo else (hi if z > hi else z)
+            return (cx, cy, cz), (cx != x or cy != y or cz != z)
     out, sat = [], False
     for v in xyz:
         c = min(max(float(v), lo), hi)

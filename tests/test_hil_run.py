@@ -12,6 +12,7 @@ from hil.can_lockstep import LockstepRun, RunConfig
 from hil.report import report
 from protocol import can_frames, imu_node, messages, odrive as od
 from protocol.mcap_log import read_messages
+from protocol.wire import FrameError
 from vehicle_agent.can_io import CanIO
 from vehicle_agent.odrive_driver import ODriveDriver
 
@@ -194,3 +195,82 @@ def test_garbage_is_visible_in_can_stats_telemetry(tmp_path):
     ts = np.array([d["t_ns"] for d in states[:-1]])  # the last one is the shutdown message
     assert np.all(np.diff(ts) == 5_000_000)
     assert states[-1]["safety_state"] == "disarmed"
+
+
+def _status_view(drv):
+    return [repr(vars(s)) for s in drv.status]  # repr: NaN compares equal to NaN
+
+
+def test_driver_fast_path_reads_like_the_checked_decoder():
+    """ODriveDriver.handle's payload fast path (bytes) == the checked decode_odrive path (a bytearray
+    skips the fast path): same status, same FrameError kinds, for good, odd and random payloads."""
+    rng = np.random.default_rng(3)
+    edges = [0.0, -0.0, 0.5, 1.68, 1.6800001, 2.4, 200.0, 200.00002, 1e30, math.nan, math.inf, -math.inf]
+    payloads = [struct.pack("<ff", a, b) for a in edges for b in edges]
+    payloads += [bytes(rng.integers(0, 256, 8, dtype=np.uint8)) for _ in range(300)]
+    payloads += [bytes(4), bytes(7), b""]
+    cmds = (od.Cmd.HEARTBEAT, od.Cmd.GET_ENCODER_ESTIMATES, od.Cmd.GET_TORQUES, od.Cmd.GET_ERROR)
+    for wheel_dir, gear in (((1.0, -1.0, 1.0, -1.0), 1.0), ((1.0, 1.0, 1.0, 1.0), 4.0)):
+        fast, checked = (ODriveDriver(gear_ratio=gear, wheel_dir=wheel_dir) for _ in range(2))
+        n_ok = 0
+        for k, data in enumerate(payloads):
+            aid = (k % 4) << 5 | int(cmds[k % len(cmds)])
+            t = 0.001 * k
+            outcome = []
+            for drv, d in ((fast, data), (checked, bytearray(data))):
+                try:
+                    outcome.append(("ok", drv.handle(aid, d, t)))
+                except FrameError as e:
+                    outcome.append(("err", e.kind))
+            assert outcome[0] == outcome[1], (hex(aid), data.hex())
+            n_ok += outcome[0][0] == "ok"
+            assert _status_view(fast) == _status_view(checked), (hex(aid), data.hex())
+        assert 50 < n_ok < len(payloads)  # both accepted and rejected frames were exercised
+
+
+def test_emulator_torque_fast_path_acts_like_the_checked_decoder():
+    from hil.odrive_emu import ODriveEmuConfig, ODriveEmulator
+
+    def emu():
+        e = ODriveEmulator(ODriveEmuConfig(2, direction=-1.0, gear_ratio=2.0))
+        for fr in ODriveDriver().arm_frames()[6:9]:  # node 2: controller mode, zero torque, closed loop
+            e.receive(*fr, 0.0)
+        return e
+
+    fast, checked = emu(), emu()
+    assert fast.enabled
+    aid = 2 << 5 | od.Cmd.SET_INPUT_TORQUE
+    vals = [0.3, -0.84, 0.8400001, 1.2, 1.2000001, 5.0, math.nan, math.inf]
+    frames = [(aid, struct.pack("<f", v) + bytes(4)) for v in vals] + [(aid, struct.pack("<f", 0.2)), (aid, bytes(5))]
+    frames += [(1 << 5 | od.Cmd.SET_INPUT_TORQUE, struct.pack("<f", 0.5) + bytes(4))]  # another node's
+    for k, (a, data) in enumerate(frames):
+        fast.receive(a, data, 0.01 * k)
+        checked.receive(a, bytearray(data), 0.01 * k)  # a bytearray takes the checked path
+        assert repr(vars(fast)) == repr(vars(checked)), (k, data.hex())
+    assert fast.rx_rejected == 4 and fast.wheel_torque_cmd() == pytest.approx(-0.4)  # 5.0, NaN, inf, DLC 5
+
+
+def test_positional_can_message_is_the_keyword_one():
+    """CanIO.send and VirtualCar._send build frames positionally (cheaper): pin python-can's order."""
+    a = can.Message(0.0, 0x123, False, False, False, None, 3, b"\x01\x02\x03")
+    b = can.Message(arbitration_id=0x123, data=b"\x01\x02\x03", is_extended_id=False)
+    assert a.equals(b, timestamp_delta=None) and a.dlc == 3 and not a.is_extended_id and a.channel is None
+
+
+def test_car_hands_frames_only_to_their_node():
+    from hil.virtual_car import CarConfig, VirtualCar
+
+    chan = "node-dispatch"
+    car_bus, tx = can.Bus(interface="lockstep", channel=chan), can.Bus(interface="lockstep", channel=chan)
+    try:
+        car = VirtualCar(CarConfig(), car_bus)
+        for n in (0, 2):
+            tx.send(can.Message(arbitration_id=n << 5 | od.Cmd.SET_INPUT_TORQUE, data=bytes(8), is_extended_id=False))
+        tx.send(can.Message(arbitration_id=3 << 5 | od.Cmd.HEARTBEAT, is_remote_frame=True, is_extended_id=False))
+        tx.send(can.Message(arbitration_id=0x092, data=bytes(8), is_extended_id=False))  # IMU id: no axis
+        car.step()
+        assert [ax.rx_frames for ax in car.axes] == [1, 0, 1, 1] and car.axes[3].rx_remote == 1
+        assert car.rx == 3 and car.rx_remote == 1
+    finally:
+        car_bus.shutdown()
+        tx.shutdown()

@@ -583,3 +583,121 @@ def test_frames_cross_a_python_can_virtual_bus():
     assert got[0] == od.SetInputTorque(0, np.float32(0.4)) and got[1] == msgs[1] and got[-1] == msgs[-1]
     asm = imu_node.ImuAssembler()
     assert [asm.push(m) for m in got[2:5]][-1].counter == 3
+
+
+# --- the hot-path builders and readers agree with the message codecs -----------
+
+def _outcome(fn, *args):
+    """("ok", value) or ("err", FrameError kind) of a call."""
+    try:
+        return "ok", fn(*args)
+    except FrameError as e:
+        return "err", e.kind
+
+
+odd_floats = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.floats(-300.0, 300.0),
+                       st.sampled_from([1.2, -1.2, 1.2000000476837158, 1.2000001, 2.4, 200.0, 200.00002, 3.5e38, 1e39]))
+odd_nodes = st.one_of(nodes, st.sampled_from([4, 63, 64, -1]))
+
+
+EDGES = [0.0, -0.0, 0.5, -0.84, 0.84, 0.8400001, 1.2, -1.2, 1.2000000476837158, 1.2000001, 1.68, 1.6800001,
+         2.4, 2.4000001, 64.0, 100.0, 100.00001, 199.99, 200.0, 200.00002, -200.00002, 3.4e38, 3.5e38, 1e39,
+         math.nan, math.inf, -math.inf]
+AGENT_LIMITS = od.Limits.for_wheel_torque(0.8, 1.0, 1.05)
+
+
+def test_frame_builders_equal_message_encode_on_the_edges():
+    for n in (0, 3, 4, 64):
+        for lim in (od.DEFAULT_LIMITS, AGENT_LIMITS):
+            for a in EDGES:
+                for b in EDGES:
+                    _check_frame_builders(n, a, b, lim)
+
+
+@PER_TYPE
+@given(odd_nodes, odd_floats, odd_floats, st.sampled_from([od.DEFAULT_LIMITS, AGENT_LIMITS]))
+def test_frame_builders_equal_message_encode(n, a, b, lim):
+    _check_frame_builders(n, a, b, lim)
+
+
+def _check_frame_builders(n, a, b, lim):
+    pairs = [
+        (od.encoder_estimates_frame, lambda *x: od.GetEncoderEstimates(*x[:3]).encode(x[3]), (n, a, b, lim)),
+        (od.torques_frame, lambda *x: od.GetTorques(*x[:3]).encode(x[3]), (n, a, b, lim)),
+        (od.bus_voltage_current_frame, lambda *x: od.GetBusVoltageCurrent(*x[:3]).encode(x[3]), (n, a, b, lim)),
+        (od.input_torque_frame, lambda *x: od.SetInputTorque(*x[:2]).encode(x[2]), (n, a, lim)),
+    ]
+    for fast, ref, args in pairs:
+        assert _outcome(fast, *args) == _outcome(ref, *args), fast.__name__
+
+
+@PER_TYPE
+@given(odd_nodes, st.one_of(u32, st.sampled_from([-1, 1 << 32, od.ODriveError.ESTOP_REQUESTED])),
+       st.one_of(u8, st.sampled_from([256, od.AxisState.CLOSED_LOOP_CONTROL])), u8, st.booleans())
+def test_heartbeat_frame_equals_message_encode(n, err, state, result, done):
+    assert _outcome(od.heartbeat_frame, n, err, state, result, done) == \
+        _outcome(lambda: od.Heartbeat(n, err, state, result, done).encode())
+
+
+@PER_TYPE
+@given(st.integers(0, 255), st.tuples(odd_floats, odd_floats, odd_floats), st.tuples(odd_floats, odd_floats, odd_floats),
+       st.integers(0, 0x1F), st.one_of(st.integers(0, 0xFFFF), st.just(0x10000)), st.integers(-128, 127))
+def test_sample_payloads_equal_sample_frames(c, g, a, flags, t_us, temp):
+    def ref():
+        return [m.encode() for m in imu_node.sample_frames(imu_node.ImuSample(c, g, a, flags, t_us, temp))]
+    assert _outcome(imu_node.sample_payloads, c, g, a, flags, t_us, temp) == _outcome(ref)
+
+
+def test_clamp_axes_fast_path_matches_the_general_one():
+    big = 11.0
+    for xyz in [(0.1, -0.2, 0.3), (big, -big, 0.0), (math.nan, 0.0, 1.0), (math.inf, -math.inf, -0.0),
+                (imu_node.GYRO_MAX, -imu_node.GYRO_MAX - 1e-5, 5.0)]:
+        fast = imu_node.clamp_axes(xyz, imu_node.GYRO_LSB)
+        general = imu_node.clamp_axes(list(xyz), imu_node.GYRO_LSB)  # a list takes the general loop
+        assert repr(fast) == repr(general)  # (repr: NaN == NaN, and -0.0 stays -0.0)
+    assert imu_node.clamp_axes((big, 0.0, 0.0), imu_node.GYRO_LSB) == ((imu_node.GYRO_MAX, 0.0, 0.0), True)
+    with pytest.raises(ValueError):
+        imu_node.clamp_axes((1.0, 2.0), imu_node.GYRO_LSB)
+
+
+def _frame_stream(draw_ops):
+    """IMU (id, payload) frames: good samples, dropped/duplicated/corrupted frames, wrong DLCs."""
+    out = []
+    for c, op in draw_ops:
+        frames = [m.encode() for m in imu_node.sample_frames(_sample(counter=c))]
+        if op == "drop_gyro":
+            frames = frames[1:]
+        elif op == "drop_accel":
+            frames = [frames[0], frames[2]]
+        elif op == "dup_gyro":
+            frames = [frames[0]] + frames
+        elif op == "flip":
+            aid, d = frames[1]
+            frames[1] = (aid, bytes([d[0] ^ 4]) + d[1:])
+        elif op == "nibble":
+            aid, d = frames[0]
+            frames[0] = (aid, d[:7] + bytes([d[7] ^ 0x10]))
+        elif op == "short":
+            aid, d = frames[2]
+            frames[2] = (aid, d[:6])
+        elif op == "status_only":
+            frames = frames[2:]
+        out += frames
+    return out
+
+
+@PER_TYPE
+@given(st.lists(st.tuples(st.integers(0, 255), st.sampled_from(
+    ["ok", "ok", "ok", "drop_gyro", "drop_accel", "dup_gyro", "flip", "nibble", "short", "status_only"])),
+    min_size=1, max_size=12), st.booleans())
+def test_push_frame_equals_push_of_the_decoded_message(ops, mixed):
+    """Same samples, same FrameError kinds, same counters; also when push and push_frame are mixed."""
+    a, b = imu_node.ImuAssembler(), imu_node.ImuAssembler()
+    for k, (aid, data) in enumerate(_frame_stream(ops)):
+        ra = _outcome(lambda: a.push(imu_node.decode_imu(aid, data)))
+        if mixed and k % 2:
+            rb = _outcome(lambda: b.push(imu_node.decode_imu(aid, data)))
+        else:
+            rb = _outcome(b.push_frame, aid, data)
+        assert ra == rb
+    assert (a.good, a.bad, a._last) == (b.good, b.bad, b._last)

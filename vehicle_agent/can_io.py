@@ -214,9 +214,11 @@ class CanIO:
     def send(self, frames: Sequence[Frame], t: float) -> bool:
         """Send frames in order; False (and counted) if the bus refused any."""
         ok = True
+        send, Message = self.bus.send, can.Message
         for aid, data in frames:
             try:
-                self.bus.send(can.Message(arbitration_id=aid, data=data, is_extended_id=False), timeout=0.0)
+                # Message(arbitration_id=aid, data=data, is_extended_id=False), positionally (cheaper)
+                send(Message(0.0, aid, False, False, False, None, len(data), data), timeout=0.0)
             except (can.CanError, OSError) as e:
                 self.stats.tx_errors += 1
                 self.last_tx_error = str(e)
