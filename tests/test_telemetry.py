@@ -206,6 +206,16 @@ def test_encode_with_seq_keeps_field_order_and_validates():
         encode_with_seq(bad, 0)
 
 
+@pytest.mark.parametrize("name", sorted(n for n, x in EX.items() if type(x).stream is not None))
+def test_encode_with_seq_is_the_wire_encoding_with_only_seq_changed(name):
+    msg = EX[name]
+    d = json.loads(msg.encode())
+    d["seq"] = 123
+    want = json.dumps(d, separators=(",", ":"), ensure_ascii=True).encode()
+    assert encode_with_seq(msg, 123) == want
+    assert msg.seq != 123 and json.loads(msg.encode())["seq"] == msg.seq  # msg untouched
+
+
 # --- AgentLink over Zenoh (loopback) ---------------------------------------------
 
 def _client(port: int) -> zenoh.Session:

@@ -69,9 +69,11 @@ In the loop, once per period::
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import itertools
 import json
 import logging
+import operator
 import threading
 import time
 from collections import deque
@@ -423,8 +425,40 @@ def _stream_of(msg: Any) -> str:
     return stream
 
 
+def _wire_fields(cls: type) -> Optional[Callable[[Any], tuple]]:
+    """A getter for cls's wire fields after (t_ns, seq), in json_bytes order; None if cls has no such form."""
+    try:
+        params = list(inspect.signature(cls.json_bytes).parameters.values())
+    except (AttributeError, TypeError, ValueError):
+        return None
+    names = [p.name for p in params]
+    if names[:2] != ["t_ns", "seq"] or any(p.kind is not p.POSITIONAL_OR_KEYWORD for p in params):
+        return None  # e.g. the generic json_bytes(*args, **fields) of a class with __post_init__
+    rest = names[2:]
+    if not rest:
+        return lambda msg: ()
+    if len(rest) == 1:
+        (name,) = rest
+        return lambda msg: (getattr(msg, name),)
+    return operator.attrgetter(*rest)
+
+
+_WIRE_FIELDS: dict[type, Optional[Callable[[Any], tuple]]] = {}
+
+
 def encode_with_seq(msg: m.Message, seq: int) -> bytes:
-    """msg's wire bytes with seq replaced (field order kept, msg itself untouched)."""
+    """msg's wire bytes with seq replaced (field order kept, msg itself untouched).
+
+    Through the class's generated json_bytes (the same bytes as encode(), about twice as fast as
+    to_dict + json on the publisher thread); the dict path is the fallback for a class without it.
+    """
+    cls = type(msg)
+    try:
+        get = _WIRE_FIELDS[cls]
+    except KeyError:
+        get = _WIRE_FIELDS[cls] = _wire_fields(cls)
+    if get is not None:
+        return cls.json_bytes(msg.t_ns, seq, *get(msg))  # type: ignore[attr-defined]
     d = msg.to_dict()
     d["seq"] = seq
     try:
