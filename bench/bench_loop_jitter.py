@@ -50,15 +50,20 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 CONTROL_HZ = 200.0
 WARMUP = 200  # periods before measuring: arm at 120, circle at 160, running by 200
 
-# a ground station in another process: counts what it receives, prints the count when stdin closes
+# a ground station in another process: counts what it receives; when stdin closes, waits for the count to
+# settle (samples still in flight, at most 2 s) and prints it
 _SUBSCRIBER = r"""
-import sys, zenoh
+import sys, time, zenoh
 from protocol import zenoh_rules
 s = zenoh.open(zenoh_rules.apply(zenoh.Config(), zenoh_rules.session_overrides(False, connect=[sys.argv[1]])))
 n = [0]
 sub = s.declare_subscriber("drift/car0/telemetry/**", lambda x: n.__setitem__(0, n[0] + 1))
 print("ready", flush=True)
 sys.stdin.read()
+end, last = time.monotonic() + 2.0, -1
+while n[0] != last and time.monotonic() < end:
+    last = n[0]
+    time.sleep(0.2)
 print(n[0], flush=True)
 s.close()
 """
@@ -167,26 +172,25 @@ def measure(periods: int, block: int, skip: int, paced: bool) -> dict:
         late: dict = {False: [], True: []}
         csw = {False: [0, 0], True: [0, 0]}
         pairs, last_off = [], None
-        pub_cpu, n_on = 0.0, 0
+        n_on = 0
+        pub0 = _thread_cpu(s.link._thread)
         for b in range(2 * max(1, periods // (2 * block))):
             on = b % 2 == 1
             c: list = []
             lt: list = []
             r0 = resource.getrusage(resource.RUSAGE_THREAD)
-            p0 = _thread_cpu(s.link._thread)
             s.drive(block, on, paced, c, lt)
-            p1 = _thread_cpu(s.link._thread)
             r1 = resource.getrusage(resource.RUSAGE_THREAD)
             csw[on][0] += r1.ru_nvcsw - r0.ru_nvcsw
             csw[on][1] += r1.ru_nivcsw - r0.ru_nivcsw
             cpu[on] += c[skip:]
             late[on] += lt[skip:]
             if on:
-                pub_cpu += p1 - p0
                 n_on += block
                 pairs.append(statistics.median(c[skip:]) / last_off)
             else:
                 last_off = statistics.median(c[skip:])
+        pub_cpu = _thread_cpu(s.link._thread) - pub0  # all of it: its off-block time is the on-blocks' tail
         st = s.link.stats()
     finally:
         received = s.close()
@@ -196,6 +200,7 @@ def measure(periods: int, block: int, skip: int, paced: bool) -> dict:
         "pair_ratio": statistics.median(pairs), "pub_cpu_per_step": pub_cpu * per,
         "csw_off": [x * per for x in csw[False]], "csw_on": [x * per for x in csw[True]],
         "produced": s.sw.produced, "published_before_close": st["published_total"],
+        "msgs_per_period": s.sw.produced / (WARMUP + n_on),
         "dropped": st["dropped_total"], "received": received, "late": late,
     }
 
@@ -238,7 +243,8 @@ def clock_check() -> None:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seconds", type=float, default=3.0, help="measured length per pacing per repeat (off+on)")
+    ap.add_argument("--seconds", type=float, default=3.0,
+                    help="periods per configuration (off, on) per pacing per repeat, in seconds at 200 Hz")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--block", type=int, default=40, help="periods per off or on block")
     ap.add_argument("--skip", type=int, default=4, help="periods not counted at the start of each block")
@@ -247,7 +253,7 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     if a.block <= a.skip + 1:
         ap.error("--block must be larger than --skip + 1")
-    periods = int(a.seconds * CONTROL_HZ)
+    periods = 2 * int(a.seconds * CONTROL_HZ)  # off + on
     print(f"command: python bench/bench_loop_jitter.py --seconds {a.seconds:g} --repeats {a.repeats} "
           f"--block {a.block} --mode {a.mode}")
     print(f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
@@ -281,9 +287,11 @@ def main(argv=None) -> int:
         what = "200 Hz real time, as the agent runs: the target" if mode == "paced" else "back to back: stress"
         print(f"  {mode:<6} off {off * 1e6:5.0f} us  on {on * 1e6:5.0f} us  ratio {ratio:.3f} "
               f"({ratio - 1:+.1%}; block pairs {pairs - 1:+.1%})   [{what}]")
+    mpp = statistics.median(x["msgs_per_period"] for m in modes for x in res[m])
+    print(f"  (telemetry on: {mpp:.2f} messages per period, {mpp * CONTROL_HZ:.0f} msg/s at 200 Hz)")
     if "paced" in res:
         print("\nreal-time 200 Hz loop wake-up lateness (ms): p50 / p99 / max")
-        rows = [("bare sleep loop", bare_sleep(periods))]
+        rows = [("bare sleep loop", bare_sleep(periods // 2))]
         for on in (False, True):
             rows.append((f"agent + car, telemetry {'on' if on else 'off'}",
                          [v for x in res["paced"] for v in x["late"][on]]))
