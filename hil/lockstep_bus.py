@@ -32,13 +32,19 @@ class LockstepBus(can.BusABC):
         self._members = LockstepBus._channels.setdefault(self._chan, [])
         self._members.append(self)
         self._open = True
+        self._targets: list = []
+        self._retarget()
+
+    def _retarget(self) -> None:
+        """Every member's list of the queues its send appends to (recomputed when members come and go)."""
+        for m in self._members:
+            m._targets = [o._q.append for o in m._members if o is not m or m._own]
 
     def send(self, msg: can.Message, timeout: Optional[float] = None) -> None:
         if not self._open:
             raise can.CanOperationError("lockstep bus is shut down")
-        for m in self._members:
-            if m is not self or self._own:
-                m._q.append(msg)
+        for append in self._targets:
+            append(msg)
 
     def recv(self, timeout: Optional[float] = None) -> Optional[can.Message]:
         if self._filters:
@@ -60,6 +66,8 @@ class LockstepBus(can.BusABC):
                 self._members.remove(self)
             except ValueError:
                 pass
+            self._targets = []
+            self._retarget()
             if not self._members:
                 LockstepBus._channels.pop(self._chan, None)
         super().shutdown()

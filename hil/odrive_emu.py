@@ -30,6 +30,7 @@ from protocol.wire import FrameError
 
 _CLOSED_LOOP = od.AxisState.CLOSED_LOOP_CONTROL
 _F32 = struct.Struct("<f")
+_TWO_PI = 2.0 * math.pi
 
 
 @dataclass(frozen=True)
@@ -79,6 +80,7 @@ class ODriveEmulator:
         self._g, self._d = cfg.gear_ratio, cfg.direction
         self._torque_id = cfg.node_id << 5 | od.Cmd.SET_INPUT_TORQUE if 0 <= cfg.node_id <= od.NODE_ID_MAX else -1
         self._torque_lim = od.bounds(od.DEFAULT_LIMITS).tq
+        self._fb_dt, self._hb_dt, self._bus_dt = 1.0 / cfg.feedback_hz, 1.0 / cfg.heartbeat_hz, 1.0 / cfg.bus_hz
 
     # ---------------------------------------------------------------- state
     @property
@@ -174,23 +176,23 @@ class ODriveEmulator:
         out: list[tuple[int, bytes]] = []
         n = c.node_id
         g, d = self._g, self._d
-        vel = float(wheel_omega * g * d / (2.0 * math.pi))  # od.wheel_to_motor_velocity
+        vel = float(wheel_omega * g * d / _TWO_PI)  # od.wheel_to_motor_velocity
         self.pos_rev += vel * (t - self._pos_t)  # encoder position: integrated at the feedback rate
         self._pos_t = t
         if te >= self._next_fb:
-            self._next_fb += 1.0 / c.feedback_hz
+            self._next_fb += self._fb_dt
             out.append(od.encoder_estimates_frame(n, self.pos_rev, vel))
-            tgt = self.input_torque if self.enabled else 0.0
+            tgt = self.input_torque if (self.axis_state == _CLOSED_LOOP and self.axis_error == 0) else 0.0  # enabled
             est = float(wheel_tau / g * d)  # od.wheel_to_motor_torque
             out.append(od.torques_frame(n, tgt, est))
         if te >= self._next_hb:
-            self._next_hb += 1.0 / c.heartbeat_hz
+            self._next_hb += self._hb_dt
             if self.heartbeat_on:
                 out.append(od.heartbeat_frame(n, self.axis_error, int(self.axis_state), 0, 1))
                 self.n_hb += 1
                 self.last_hb_error, self.last_hb_state = self.axis_error, int(self.axis_state)
         if te >= self._next_bus:
-            self._next_bus += 1.0 / c.bus_hz
+            self._next_bus += self._bus_dt
             out.append(od.bus_voltage_current_frame(n, c.bus_voltage, abs(self.input_torque) * 2.0))
         self._due = min(self._next_hb, self._next_fb, self._next_bus)
         return out

@@ -112,12 +112,20 @@ def _pack_vec(name: str, counter: int, xyz: tuple[float, float, float], lsb: flo
     if (counter.__class__ is int and 0 <= counter <= 15 and x.__class__ is float and y.__class__ is float
             and z.__class__ is float and x - x == 0.0 and y - y == 0.0 and z - z == 0.0):
         # fast path, the same arithmetic as to_raw; anything out of range takes the checked loop below
-        rx, ry, rz = round(x / lsb), round(y / lsb), round(z / lsb)
-        if _RAW_MIN <= rx <= _RAW_MAX and _RAW_MIN <= ry <= _RAW_MAX and _RAW_MIN <= rz <= _RAW_MAX:
-            return _U64.pack(counter << 60 | (rz & _MASK) << 40 | (ry & _MASK) << 20 | (rx & _MASK))
+        try:
+            rx, ry, rz = round(x / lsb), round(y / lsb), round(z / lsb)
+        except OverflowError:  # a finite value so large that value / lsb is inf
+            pass
+        else:
+            if _RAW_MIN <= rx <= _RAW_MAX and _RAW_MIN <= ry <= _RAW_MAX and _RAW_MIN <= rz <= _RAW_MAX:
+                return _U64.pack(counter << 60 | (rz & _MASK) << 40 | (ry & _MASK) << 20 | (rx & _MASK))
     word = int(_check_nibble(counter)) << 60
     for i, (axis, v) in enumerate(zip("xyz", xyz)):
-        word |= (to_raw(f"{name}.{axis}", v, lsb, FIELD_BITS) & _MASK) << (FIELD_BITS * i)
+        try:
+            raw = to_raw(f"{name}.{axis}", v, lsb, FIELD_BITS)
+        except OverflowError:  # (to_raw's round(inf)): out of range like any other too-large value
+            raise FrameError(f"{name}.{axis}={v!r} outside the representable range", "range") from None
+        word |= (raw & _MASK) << (FIELD_BITS * i)
     return _U64.pack(word)
 
 

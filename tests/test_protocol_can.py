@@ -701,3 +701,14 @@ def test_push_frame_equals_push_of_the_decoded_message(ops, mixed):
             rb = _outcome(b.push_frame, aid, data)
         assert ra == rb
     assert (a.good, a.bad, a._last) == (b.good, b.bad, b._last)
+
+
+def test_imu_huge_finite_value_is_a_range_error():
+    """value / lsb overflows to inf for a finite 1e308: a FrameError("range"), not an OverflowError."""
+    for msg in (imu_node.ImuGyro(1, 1e308, 0.0, 0.0), imu_node.ImuAccel(1, 0.0, -1e308, 0.0)):
+        with pytest.raises(FrameError) as e:
+            msg.encode()
+        assert e.value.kind == "range"
+    with pytest.raises(FrameError) as e:
+        imu_node.sample_payloads(1, (0.0, 0.0, 1e308), (0.0, 0.0, 9.81))
+    assert e.value.kind == "range"

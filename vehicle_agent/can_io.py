@@ -143,9 +143,11 @@ class CanIO:
         st = self.stats
         data = bytes(msg.data)
         aid = msg.arbitration_id
-        if self.tap:
-            self.tap(t, aid, data, "rx", bool(msg.is_error_frame))
-        if msg.is_error_frame:
+        err = msg.is_error_frame
+        tap = self.tap
+        if tap:
+            tap(t, aid, data, "rx", bool(err))
+        if err:
             st.error_frames += 1
             return
         st.rx_frames += 1
@@ -154,7 +156,9 @@ class CanIO:
             return self._reject("rtr")
         if msg.is_extended_id:
             return self._reject("unknown_id")
-        route = self._route(aid)
+        route = self._routes.get(aid)
+        if route is None:
+            route = self._route(aid)
         if route == _IMU and len(data) == 8:
             try:  # == push(can_frames.decode(aid, data)): an 8-byte IMU frame always decodes
                 s = self._asm.push_frame(aid, data)
