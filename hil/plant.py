@@ -29,6 +29,8 @@ class Plant:
         self.x = [0.0] * model.N_STATE if x is None else x
         self.t = t
         self.enabled: list[bool] = [True] * 4 if enabled is None else enabled
+        # compile (or load numba's cache) now, not in the first step of a real-time run
+        model_kernel.rk4_inplace(self._xa.copy(), self._ca, 1e-3, self._k, 1)
 
     @property
     def x(self) -> list[float]:
