@@ -181,10 +181,9 @@ class ODriveEmulator:
         self._pos_t = t
         if te >= self._next_fb:
             self._next_fb += self._fb_dt
-            out.append(od.encoder_estimates_frame(n, self.pos_rev, vel))
             tgt = self.input_torque if (self.axis_state == _CLOSED_LOOP and self.axis_error == 0) else 0.0  # enabled
             est = float(wheel_tau / g * d)  # od.wheel_to_motor_torque
-            out.append(od.torques_frame(n, tgt, est))
+            out += od.feedback_frames(n, self.pos_rev, vel, tgt, est)  # encoder estimates, torques
         if te >= self._next_hb:
             self._next_hb += self._hb_dt
             if self.heartbeat_on:

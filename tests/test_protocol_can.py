@@ -621,6 +621,11 @@ def test_frame_builders_equal_message_encode(n, a, b, lim):
 
 
 def _check_frame_builders(n, a, b, lim):
+    # feedback_frames == the two builders, whichever argument is odd
+    for args in ((1.5, a, b, 0.1), (a, 0.1, 0.1, b), (0.1, b, a, 0.1), (b, 0.1, 0.1, a), (1.5, 0.1, b, a)):
+        def both(p=args[0], v=args[1], t=args[2], e=args[3]):
+            return [od.encoder_estimates_frame(n, p, v, lim), od.torques_frame(n, t, e, lim)]
+        assert _outcome(od.feedback_frames, n, *args, lim) == _outcome(both)
     pairs = [
         (od.encoder_estimates_frame, lambda *x: od.GetEncoderEstimates(*x[:3]).encode(x[3]), (n, a, b, lim)),
         (od.torques_frame, lambda *x: od.GetTorques(*x[:3]).encode(x[3]), (n, a, b, lim)),
