@@ -24,17 +24,18 @@ Why the shape:
   up as a gap at the recorder. ``publish`` takes ownership of the message:
   do not mutate it afterwards.
 - One publisher thread drains the buffer in batches: it encodes and puts
-  everything that is waiting, then sleeps ``min_batch_interval_s`` before it
-  looks again, and when nothing is waiting it parks until the next
-  ``publish`` rings it (one lock release per batch, not per message). What
-  the loop pays for telemetry is mostly not ``publish`` itself but every time
-  the publisher thread wakes, takes the GIL and pushes into Zenoh while the
-  loop computes (a context switch, a GIL hand-off, cold caches; each Zenoh
-  put releases and re-takes the GIL), so the thread wakes at most once per
-  ``min_batch_interval_s``: at the nominal rate a period's messages leave
-  together right after the loop publishes them (no added latency), and a
-  loop that publishes faster than that gets batches instead of a wake-up per
-  message (bench/bench_loop_jitter.py measures both).
+  everything that is waiting and parks only when nothing is; a parked
+  thread is woken by the next ``publish`` (one lock release per batch, not
+  per message; the loop publishes a period's messages in one burst, so that
+  is one wake-up per period). What telemetry costs the loop is mostly not
+  ``publish`` itself but the publisher thread and Zenoh's running beside it:
+  wake-ups, GIL hand-offs (each Zenoh put releases and re-takes the GIL) and
+  cache evictions while the loop computes. At the nominal rate that work
+  happens while the loop sleeps and a period's messages leave right after
+  the loop publishes them. ``min_batch_interval_s`` > 0 also makes a batch
+  start no sooner than that after the previous one (fewer wake-ups for a
+  loop that publishes faster than nominal, at a latency price under load),
+  off by default. bench/bench_loop_jitter.py measures the cost.
 - A command query is never held inside a Zenoh callback. The callback
   validates the payload and either rejects it at once (garbage, unknown
   verb, verb that does not match the key: a rejection reply, a counter,
@@ -112,7 +113,9 @@ class LinkConfig:
     config_file: Optional[str] = None
     decimation: dict[str, int] = field(default_factory=dict)
     queue_size: int = 4096
-    min_batch_interval_s: float = 0.002  # publisher thread wakes at most this often; keep below the control period
+    # > 0: a batch starts no sooner than this after the previous one (fewer wake-ups for a loop publishing
+    # faster than nominal, at the price of latency under load: every extra sleep can wake late); 0: every burst
+    min_batch_interval_s: float = 0.0
     reply_timeout_s: float = 0.5
     inbox_size: int = 256  # commands + heartbeats waiting for the loop
 
@@ -688,8 +691,9 @@ class AgentLink:
     # publisher thread
 
     def _run(self) -> None:
-        pause = self.cfg.min_batch_interval_s
+        gap = self.cfg.min_batch_interval_s
         buf, ctl = self._buf, self._ctl
+        last_batch = -1e9
         stopping_deadline = None
         while True:
             if not buf and not ctl and not self._closed:
@@ -699,15 +703,21 @@ class AgentLink:
                     self._bell.acquire(timeout=0.05)  # the timeout keeps desk.expire() going while idle
                 self._parked = False
                 self._bell.acquire(blocking=False)  # re-arm (a ring while awake leaves it released)
-            sent = self._drain()
+            if buf or ctl:
+                # rung sooner than `gap` after the last batch began (a loop publishing faster than the nominal
+                # rate): let the rest gather. Measured from the batch start, not slept after each batch, so a
+                # late batch never makes the next period's messages wait.
+                wait = last_batch + gap - time.monotonic()
+                if wait > 0 and not self._closed:
+                    time.sleep(wait)
+                last_batch = time.monotonic()
+                self._drain()
             self.desk.expire()
             if self._closed:
                 if stopping_deadline is None:
                     stopping_deadline = time.monotonic() + 0.5
                 if (not buf and not ctl) or time.monotonic() > stopping_deadline:
                     break
-            elif sent and pause > 0:
-                time.sleep(pause)  # let the next messages gather into one batch
 
     def _drain(self) -> int:
         """Send everything buffered, replies first; returns how many items were handled."""
