@@ -85,6 +85,7 @@ class ODriveEmulator:
     # ---------------------------------------------------------------- state
     @property
     def enabled(self) -> bool:
+        # (VirtualCar.step evaluates this expression, and reads _tau_cmd, inline for every axis at 1 kHz)
         return self.axis_state == od.AxisState.CLOSED_LOOP_CONTROL and self.axis_error == 0
 
     def wheel_torque_cmd(self) -> float:

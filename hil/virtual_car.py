@@ -22,6 +22,7 @@ from .odrive_emu import ODriveEmuConfig, ODriveEmulator
 from .plant import Plant
 
 _NONE: list = []
+_CLOSED_LOOP = od.AxisState.CLOSED_LOOP_CONTROL
 
 
 @dataclass(frozen=True)
@@ -112,9 +113,9 @@ class VirtualCar:
         self._drain(t)
         pl = self.plant
         axes, en, tau_cmd = self.axes, pl.enabled, self.tau_cmd
-        for i, ax in enumerate(axes):
-            en[i] = ax.enabled
-            tau_cmd[i] = ax.wheel_torque_cmd()
+        for i, ax in enumerate(axes):  # ax.enabled and ax.wheel_torque_cmd(), read directly (1 kHz x 4 axes)
+            en[i] = ax.axis_state == _CLOSED_LOOP and ax.axis_error == 0
+            tau_cmd[i] = ax._tau_cmd
         pl.step(tau_cmd, self.dt)
         self.t = t = t + self.dt
         te = t + 1e-9
