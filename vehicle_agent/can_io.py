@@ -93,7 +93,14 @@ class CanStats:
 
 
 class CanIO:
-    """Sorts frames between the motor driver, the IMU assembler and e-stop detection."""
+    """Sorts frames between the motor driver, the IMU assembler and e-stop detection.
+
+    Thousands of frames a second pass here, so the common ones take short
+    paths that keep every check: the route of an id (driver, IMU, other) is
+    looked up once and cached, the driver reads its cyclic feedback straight
+    from the payload, and IMU samples are assembled from the raw frames
+    (ImuAssembler.push_frame). Rejects are counted by kind as on the long path.
+    """
 
     def __init__(self, bus: can.BusABC, driver: MotorDriver, tap: Optional[Tap] = None,
                  max_rx_per_poll: int = 2000):

@@ -56,7 +56,8 @@ class MotorDriver(ABC):
 
     @abstractmethod
     def owns(self, arbitration_id: int) -> bool:
-        """True if this frame id belongs to one of the driver's axes."""
+        """True if this frame id belongs to one of the driver's axes (a function of the id alone:
+        CanIO caches the answer per id)."""
 
     @abstractmethod
     def handle(self, arbitration_id: int, data: bytes, t: float) -> Optional[str]:
