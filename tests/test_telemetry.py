@@ -420,3 +420,29 @@ def test_a_burst_is_sent_in_a_few_batches_and_close_flushes_it(agent):
     assert wait_until(lambda: len(got) == 300, 5)
     assert got == list(range(300))
     sub.undeclare()
+
+
+def test_cmd_replies_answered_from_several_threads_leave_in_seq_order():
+    port = free_port()
+    link = AgentLink(LinkConfig(vehicle_id="car0", listen=(f"tcp/127.0.0.1:{port}",), inbox_size=1000))
+    sent: list[int] = []
+    link._put = lambda stream, payload: sent.append(json.loads(payload)["seq"])  # type: ignore[method-assign]
+    answered: list[m.CommandReply] = []
+    for i in range(800):  # as if from Zenoh queries; respond() collects the query answers
+        assert link.desk.on_query("arm", cmd("arm", seq=i).encode(), answered.append) is not None
+    pcs = link.poll_commands()
+    assert len(pcs) == 800
+
+    def answer(part: list) -> None:
+        for pc in part:
+            pc.reply(True, "ok")
+
+    threads = [threading.Thread(target=answer, args=(pcs[k::4],)) for k in range(4)]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join(10)
+    assert wait_until(lambda: len(sent) == 800, 5)
+    assert sent == list(range(800))  # stamped and queued together: send order is seq order
+    assert sorted(r.seq for r in answered) == list(range(800))
+    link.close()
