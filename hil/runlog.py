@@ -18,6 +18,9 @@ from protocol.mcap_log import McapLogError, McapLogWriter, read_messages
 from .metrics import RunSeries
 
 
+_can_frame_json = msg.can_frame_json
+
+
 class RunLog:
     """Thin writer for one run; `now_s` is the simulated clock.
 
@@ -53,7 +56,8 @@ class RunLog:
     def put(self, topic: str, m: msg.Message) -> None:
         if self._frames:
             self._flush_frames()
-        self.w.write_message(topic, m, m.t_ns)
+        # = self.w.write_message(topic, m, m.t_ns), one call less
+        self.w.write_encoded(topic, m.schema_name, m.encode(), m.t_ns, m.seq, type(m)._full_schema)
 
     def telemetry(self, m: msg.Message) -> None:
         self.put(self._telemetry_key(m.stream), m)
@@ -76,8 +80,9 @@ class RunLog:
         self.t_s = t_ns * 1e-9
         seq = self.seq(self.k_truth)
         X, Y, psi, u, v = x[0], x[1], x[2], x[3], x[4]
-        data = msg.HilTruth.json_bytes(t_ns, seq, X, Y, psi, u, v, x[5], math.atan2(v, u), list(x[6:10]),
-                                       list(tau_cmd))
+        # x[6:10] and tau_cmd as they come: a list or tuple is encoded as is, anything else (a numpy
+        # array, an iterable) takes the checked path, which turns it into the same list
+        data = msg.HilTruth.json_bytes(t_ns, seq, X, Y, psi, u, v, x[5], math.atan2(v, u), x[6:10], tau_cmd)
         w = self.w
         w.write_encoded(self.k_truth, "drift.HilTruth", data, t_ns, seq, msg.HilTruth._full_schema)
         w.write_encoded(self.k_pose, "foxglove.PoseInFrame", msg.pose_in_frame_json(t_ns, X, Y, psi), t_ns)
@@ -86,9 +91,11 @@ class RunLog:
         """One raw frame on `can/<vid>/frames` (pre-encoded and batched: this is the log's hot path)."""
         if self._closed:
             raise McapLogError(f"{self.w.path}: writer is closed")  # as the writer says for any late write
-        seq = self.seq(self.k_frames)
+        seqs, k = self._seq, self.k_frames
+        seq = seqs.get(k, 0)
+        seqs[k] = seq + 1
         fr = self._frames
-        fr.append((msg.can_frame_json(t_ns, seq, aid, data, direction, err), t_ns, seq))
+        fr.append((_can_frame_json(t_ns, seq, aid, data, direction, err), t_ns, seq))
         if len(fr) >= self._FRAME_BATCH:
             self._flush_frames()
 

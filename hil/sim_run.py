@@ -40,7 +40,7 @@ def run_sim(scenario: str, out: str, seed: int = 0, noise: bool = True, vehicle_
         log.telemetry_json(State, state_json(t_ns, seq, rec.phase, Ref(u, b, r), rec.u_m, rec.r_m, None, None, None,
                                              None, None, None, None, None, None, "running"), t_ns, seq)
         seq = log.seq("torque_cmd")
-        log.telemetry_json(TorqueCmd, torque_json(t_ns, seq, list(rec.tau_cmd)), t_ns, seq)
+        log.telemetry_json(TorqueCmd, torque_json(t_ns, seq, rec.tau_cmd), t_ns, seq)
         if progress and rec.t >= next_tick[0]:
             progress(rec.t, total)
             next_tick[0] += 5.0

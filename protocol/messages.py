@@ -77,16 +77,21 @@ def fld(
     omit_default: bool = False,
     item_min: Optional[float] = None,
     item_max: Optional[float] = None,
+    memo: bool = False,
 ):
     """A message field: the type comes from the annotation, the rest from here.
 
     min/max bound a scalar (or, for arrays, item_min/item_max bound items);
     length fixes an array's length; omit_default leaves the field out of the
-    JSON when it equals its default (needs a default).
+    JSON when it equals its default (needs a default). memo (float fields
+    and float arrays): the fast encoder looks the number's text up in a
+    small shared table first -- for values that recur (references, torques
+    logged twice per period, a pose that repeats the truth's X/Y), since
+    float repr is most of an encoder's time. Wire bytes are unaffected.
     """
     meta = {
         "desc": desc, "unit": unit, "min": min, "max": max, "length": length,
-        "omit_default": omit_default, "item_min": item_min, "item_max": item_max,
+        "omit_default": omit_default, "item_min": item_min, "item_max": item_max, "memo": memo,
     }
     kw: dict[str, Any] = {"metadata": meta}
     if default is not dataclasses.MISSING:
@@ -256,7 +261,26 @@ def _with_null(emit, nullable: bool):
     return e
 
 
-def _number(nullable: bool, lo: Optional[float], hi: Optional[float]) -> Codec:
+_MEMO: dict[float, str] = {}  # nonzero finite float -> repr (see fld(memo=...))
+_MEMO_MAX = 2048
+
+
+def _memo_repr(x: float) -> str:
+    """repr(x), remembered for nonzero x (0.0 and -0.0 compare equal but print differently).
+
+    Equal nonzero finite floats are the same double, so a hit is exactly
+    repr(x). The table is bounded: emptied when full (values that do not
+    recur just cycle through it).
+    """
+    s = x.__repr__()
+    if x:
+        if len(_MEMO) >= _MEMO_MAX:
+            _MEMO.clear()
+        _MEMO[x] = s
+    return s
+
+
+def _number(nullable: bool, lo: Optional[float], hi: Optional[float], memo: bool = False) -> Codec:
     def check_range(x: float) -> float:
         if lo is not None and x < lo:
             raise _Bad(f"{x!r} is below the minimum {lo!r}")
@@ -313,10 +337,14 @@ def _number(nullable: bool, lo: Optional[float], hi: Optional[float]) -> Codec:
     bounds = _bounds_expr(lo, hi, True)
 
     def emit(E: _Emit, v: str):
-        return [f"if {v}.__class__ is not float:",
-                f"    if {v}.__class__ is not _F64: {E.FAIL}",
-                f"    {v} = _float({v})",
-                f"if not ({bounds.format(v=v)}): {E.FAIL}"], f"{v}!r"
+        lines = [f"if {v}.__class__ is not float:",
+                 f"    if {v}.__class__ is not _F64: {E.FAIL}",
+                 f"    {v} = _float({v})",
+                 f"if not ({bounds.format(v=v)}): {E.FAIL}"]
+        if not memo:
+            return lines, f"{v}!r"
+        o = E.tmp()
+        return lines + [f"{o} = _MEMO.get({v}) or _memo_repr({v})"], o
 
     return Codec(enc, dec, schema, fast, emit=_with_null(emit, nullable))
 
@@ -647,7 +675,7 @@ def _compile(hint: Any, meta: dict) -> Codec:
     inner, nullable = _unwrap_optional(hint)
     origin = typing.get_origin(inner)
     if inner is float:
-        return _number(nullable, meta.get("min"), meta.get("max"))
+        return _number(nullable, meta.get("min"), meta.get("max"), bool(meta.get("memo")))
     if inner is int:
         return _integer(nullable, meta.get("min"), meta.get("max"))
     if inner is bool:
@@ -661,7 +689,7 @@ def _compile(hint: Any, meta: dict) -> Codec:
         return _string(nullable, tuple(choices))
     if origin is list:
         (item_hint,) = typing.get_args(inner)
-        item = _compile(item_hint, {"min": meta.get("item_min"), "max": meta.get("item_max")})
+        item = _compile(item_hint, {"min": meta.get("item_min"), "max": meta.get("item_max"), "memo": meta.get("memo")})
         return _array(item, nullable, meta.get("length"))
     if origin is dict:
         khint, vhint = typing.get_args(inner)
@@ -883,6 +911,7 @@ def _fast_encoders(cls) -> None:
         return  # pragma: no cover - every current message type has a fast form
     ns: dict[str, Any] = {"_FAIL_": _FAIL_, "_MISSING": _MISSING, "_Bad": _Bad, "_INF": _INF, "_F64": _NotYet,
                           "_float": float, "_astr": _ascii_str, "_CENC": _C_ENCODER,
+                          "_MEMO": _MEMO, "_memo_repr": _memo_repr,
                           "_SIMPLE": frozenset((bool, int, float, str, type(None))),
                           "_chk": getattr(cls, "_check_encoded", None)}
     E = _Emit(ns)
@@ -1014,9 +1043,9 @@ _SEQ = "sender sequence number for this stream"
 class Ref(_Struct):
     """Active controller reference (the next hold's while pulsing)."""
 
-    u: float = fld("reference longitudinal speed", unit="m/s")
-    beta: float = fld("reference sideslip angle", unit="rad")
-    r: float = fld("reference yaw rate, >0 counter-clockwise", unit="rad/s")
+    u: float = fld("reference longitudinal speed", unit="m/s", memo=True)
+    beta: float = fld("reference sideslip angle", unit="rad", memo=True)
+    r: float = fld("reference yaw rate, >0 counter-clockwise", unit="rad/s", memo=True)
 
 
 @_message("drift.State", "state")
@@ -1052,7 +1081,7 @@ class TorqueCmd(Message):
 
     t_ns: int = fld(_T_NS, unit="ns", min=0, max=INT64_MAX)
     seq: int = fld(_SEQ, min=0, max=INT64_MAX)
-    tau: list[float] = fld("commanded wheel torque FL, FR, RL, RR", unit="N m", length=4)
+    tau: list[float] = fld("commanded wheel torque FL, FR, RL, RR", unit="N m", length=4, memo=True)
 
 
 @_message("drift.Feedback", "feedback")
@@ -1142,15 +1171,15 @@ class HilTruth(Message):
 
     t_ns: int = fld(_T_NS, unit="ns", min=0, max=INT64_MAX)
     seq: int = fld(_SEQ, min=0, max=INT64_MAX)
-    X: float = fld("world x", unit="m")
-    Y: float = fld("world y", unit="m")
+    X: float = fld("world x", unit="m", memo=True)  # the pose repeats X and Y
+    Y: float = fld("world y", unit="m", memo=True)
     psi: float = fld("heading", unit="rad")
     u: float = fld("body longitudinal speed", unit="m/s")
     v: float = fld("body lateral speed, >0 left", unit="m/s")
     r: float = fld("yaw rate, >0 counter-clockwise", unit="rad/s")
     beta: float = fld("sideslip atan2(v, u)", unit="rad")
     tau: list[float] = fld("actual wheel torque FL, FR, RL, RR", unit="N m", length=4)
-    tau_cmd: list[float] = fld("commanded wheel torque FL, FR, RL, RR", unit="N m", length=4)
+    tau_cmd: list[float] = fld("commanded wheel torque FL, FR, RL, RR", unit="N m", length=4, memo=True)
 
 
 _HEX = frozenset("0123456789abcdefABCDEF")
@@ -1465,8 +1494,10 @@ def pose_in_frame_json(t_ns: int, X: float, Y: float, psi: float, frame_id: str 
         if -_INF < x < _INF and -_INF < y < _INF and -_INF < h < _INF:
             h *= 0.5
             sec, nsec = divmod(t_ns, 1_000_000_000)
+            xs = _MEMO.get(x) or _memo_repr(x)  # usually the HilTruth X/Y just written
+            ys = _MEMO.get(y) or _memo_repr(y)
             return (f'{{"timestamp":{{"sec":{sec},"nsec":{nsec}}},"frame_id":{_ascii_str(frame_id)},"pose":'
-                    f'{{"position":{{"x":{x!r},"y":{y!r},"z":0.0}},'
+                    f'{{"position":{{"x":{xs},"y":{ys},"z":0.0}},'
                     f'"orientation":{{"x":0.0,"y":0.0,"z":{math.sin(h)!r},"w":{math.cos(h)!r}}}}}}}').encode()
     return _dumps_ascii(pose_in_frame(t_ns, X, Y, psi, frame_id))
 

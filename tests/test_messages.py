@@ -579,3 +579,18 @@ def test_fast_encoder_edge_texts():
 def test_pose_in_frame_json_matches_the_dict_path(t_ns, X, Y, psi, frame_id):
     assert _outcome(lambda: m.pose_in_frame_json(t_ns, X, Y, psi, frame_id)) == \
         _outcome(lambda: m._dumps_ascii(m.pose_in_frame(t_ns, X, Y, psi, frame_id)))
+
+
+def test_memoized_numbers_print_exactly_as_repr():
+    """fld(memo=True) fields look their text up in a shared table: zeros (0.0 == -0.0) never go in it."""
+    m._MEMO.clear()
+    for v in [0.0, -0.0, 1e16, 5e-324, 0.1, 0.1, -0.0, 0.0, 2.0 ** 60, -1e-7]:
+        t = m.TorqueCmd(t_ns=0, seq=0, tau=[v, -v, np.float64(v), v])
+        assert t.encode() == t._encode_checked()
+        want = m._dumps_ascii(m.pose_in_frame(3, v, -v, 0.5))
+        assert m.pose_in_frame_json(3, v, -v, 0.5) == want
+    assert 0.0 not in m._MEMO and m._MEMO[0.1] == "0.1" and m._MEMO[1e16] == "1e+16"
+    assert b"[-0.0,0.0,-0.0,-0.0]" in m.TorqueCmd(t_ns=0, seq=0, tau=[-0.0, 0.0, -0.0, -0.0]).encode()
+    for i in range(m._MEMO_MAX + 10):
+        assert m._memo_repr(i + 0.5) == repr(i + 0.5)
+    assert 0 < len(m._MEMO) <= m._MEMO_MAX
