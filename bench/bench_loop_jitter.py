@@ -19,8 +19,11 @@ Two pacings, both reported:
   hand-offs, caches).
 - free: steps back to back with no sleep. A stress case, not the operating point: the loop holds the GIL
   ~100 % of the time, so all of the publisher thread's work is squeezed into the loop's compute (each Zenoh
-  put releases and re-takes the GIL) and the per-step cost depends on how often that thread wakes; it can
-  also fall behind (the "sent" column: published / produced).
+  put releases and re-takes the GIL) and the per-step cost depends on how often that thread wakes and on
+  what else runs on the host (the same code measures anywhere from +4 % to +30 % here); the publisher can
+  also fall behind (the "sent" column: published / produced). The old version of this bench measured only
+  this case, with the two configurations in separate runs.
+  (A paced step itself costs more CPU than a back-to-back one: caches are cold after each sleep.)
 
 The thread CPU clock does not charge time spent waiting for the GIL (--clock-check shows it: the same work
 with a GIL-hogging thread beside it takes twice the wall time and the same CPU time), so "on" is not
