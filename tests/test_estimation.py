@@ -519,3 +519,24 @@ def test_tuning_file_errors(tmp_path, tuning):
         tuning.with_(r_gyro=-1.0)
     with pytest.raises(TuningError):
         tuning.with_(scheme="rk3")
+
+
+def test_update_vector_is_update_without_the_measurement_object(tuning):
+    """The agent's path (update_vector) fuses exactly what update(UkfMeasurement) fuses, gaps and infs included."""
+    X = simulate(SIM, 2.6, drift_controller)[-80:]
+    S = sensors(SIM, X, Noise(), np.random.default_rng(12))
+    a, b = SideslipUKF(SIM, tuning, DT), SideslipUKF(SIM, tuning, DT)
+    for k, s in enumerate(S):
+        z = s[:7].copy()
+        if k % 5 == 1:
+            z[1] = np.nan
+        if k % 9 == 2:
+            z[4] = np.inf
+        for f in (a, b):
+            f.predict(s[7:11])
+        a.update(UkfMeasurement(z[0], z[1], z[2], z[3:7]))
+        b.update_vector(z.tolist())
+        assert a.x.tolist() == b.x.tolist() and a.P.tolist() == b.P.tolist()
+        assert a.estimate() == b.estimate()
+    with pytest.raises(ValueError, match="7 entries"):
+        b.update_vector([0.0] * 6)

@@ -144,11 +144,9 @@ class Agent:
     def _estimate(self, m: Measurements) -> None:
         if self.est is None:
             return
-        from .estimation.ukf import UkfMeasurement
-
         tau = [x if math.isfinite(x) else 0.0 for x in m.tau_meas]
         self.est.predict(tau, self.step_dt)
-        self.est.update(UkfMeasurement(gyro_r=m.gyro_z, ax=m.ax, ay=m.ay, wheel_speed=list(m.omega)))
+        self.est.update_vector((m.gyro_z, m.ax, m.ay, *m.omega))  # NaN = absent
         self.est_out = self.est.estimate()
         if math.isfinite(m.ax) and math.isfinite(m.ay) and math.isfinite(m.r) and math.isfinite(m.u):
             self.beta_int = self._integrator.step(m.ax, m.ay, m.r, m.u, self.step_dt)

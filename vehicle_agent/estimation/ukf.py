@@ -954,9 +954,6 @@ class SideslipUKF:
 
     def update(self, meas: UkfMeasurement) -> None:
         """Fuse whichever channels of `meas` are present; absent ones are skipped and flagged."""
-        z = meas.vector()
-        mask = np.isfinite(z)
-        m = mask.tolist()
         flags: set[str] = set()
         tau = self._tau
         if meas.tau is not None:
@@ -966,6 +963,24 @@ class SideslipUKF:
             tau = np.where(np.isfinite(tm), tm, self._tau)
             if not np.isfinite(tm).all():
                 flags.add("tau_missing")
+        self._update(meas.vector(), tau, flags)
+
+    def update_vector(self, z: Sequence[float]) -> None:
+        """update() from the measurement vector [gyro_r, ax, ay, w_FL, w_FR, w_RL, w_RR] (MEAS_NAMES).
+
+        NaN or inf marks an absent channel; the torques are those of the last
+        predict(). The agent's path: one array instead of a UkfMeasurement
+        per 5 ms period.
+        """
+        z = np.array(z, dtype=float)
+        if z.shape != (DIM_Z,):
+            raise ValueError(f"the measurement vector needs {DIM_Z} entries ({', '.join(MEAS_NAMES)}), "
+                             f"got shape {z.shape}")
+        self._update(z, self._tau, set())
+
+    def _update(self, z: np.ndarray, tau: np.ndarray, flags: set[str]) -> None:
+        mask = np.isfinite(z)
+        m = mask.tolist()
         if not m[0]:
             flags.add("gyro_missing")
         if not (m[1] and m[2]):
