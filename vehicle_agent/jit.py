@@ -6,10 +6,12 @@ arithmetic in the interpreter, so the plant's RK4 and the UKF's kernel are
 compiled with numba. Compiled code is cached on disk (`cache=True`) so that
 only the first process after an install pays the compile.
 
-DRIFT_NO_JIT=1 in the environment runs the same functions interpreted (for
-debugging with pdb, or on a platform without numba wheels): results are the
-same up to the last bits of the transcendental functions and summation
-order, so same-seed logs of the two modes are not byte-identical.
+DRIFT_NO_JIT=1 in the environment (or numba missing) does without numba: the
+plant's kernel runs interpreted (bit for bit the compiled result) and the
+UKF defaults to its filterpy backend (equal to the kernel to ~1e-11, not bit
+for bit, so same-seed logs of the two modes differ in the last bits of the
+estimates). The VM tier uses it: under software emulation importing numba
+alone takes ~27 s per process.
 """
 from __future__ import annotations
 

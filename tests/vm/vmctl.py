@@ -423,6 +423,10 @@ export DRIFT_HIL_VM_RWDIR="$RW"
 export PYTHONDONTWRITEBYTECODE=1
 export HOME=/tmp
 export HYPOTHESIS_STORAGE_DIRECTORY=/tmp/hypothesis
+# No numba in the guest: under software emulation `import numba` alone takes ~27 s and every process
+# (agent, virtual car) pays it, and the host's compiled cache does not fit qemu's CPU. DRIFT_NO_JIT=1 runs
+# the plant interpreted (bit for bit the same) and the agent's UKF on its filterpy backend (equal to 1e-11).
+export DRIFT_NO_JIT=1
 {fast_fs}
 cd {cwd} || fail "cd {cwd}"
 timeout -k 10 {budget} sh {rw}/command.sh

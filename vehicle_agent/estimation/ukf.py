@@ -61,6 +61,7 @@ from scipy.linalg import eigh
 
 from .. import model
 from . import ukf_kernel
+from ..jit import HAVE_NUMBA
 from ..params import SIM, VehicleParams
 
 IU, IV, IR, IBG, IBX, IBY, IK = range(7)
@@ -507,9 +508,11 @@ class SideslipUKF:
     """
 
     def __init__(self, params: VehicleParams = SIM, tuning: UkfTuning | None = None,
-                 dt: float = 0.005, batched: bool = True, backend: str = "kernel"):
+                 dt: float = 0.005, batched: bool = True, backend: Optional[str] = None):
         if not (dt > 0 and math.isfinite(dt)):
             raise ValueError(f"dt must be positive and finite, got {dt!r}")
+        if backend is None:  # the compiled kernel, unless numba is missing or switched off (DRIFT_NO_JIT=1)
+            backend = "kernel" if HAVE_NUMBA else "filterpy"
         if backend not in ("kernel", "filterpy"):
             raise ValueError(f"backend must be 'kernel' or 'filterpy', got {backend!r}")
         self.backend = backend
