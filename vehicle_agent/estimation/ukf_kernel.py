@@ -89,28 +89,33 @@ def _grip(k, tc):
 
 
 @njit
+def _tyre(u, v, r, i, k, tau, mc):
+    """(Fx, Fy) of tyre i at torque tau[i] / k: the friction-circle model of model.tire_forces."""
+    fmax2, fxmax, veps = mc[M_FMAX2], mc[M_FXMAX], mc[M_VEPS]
+    ui = u - r * mc[M_Y0 + i]
+    vi = v + r * mc[M_X0 + i]
+    a = abs(ui)
+    alpha = math.atan2(vi, a if a > veps else veps)
+    fx = tau[i] / k / mc[M_RW]
+    fx = fxmax if fx > fxmax else (-fxmax if fx < -fxmax else fx)
+    c2 = fmax2 - fx * fx
+    cap = math.sqrt(c2) if c2 > 0.0 else 0.0
+    fy = mc[M_NEGCA] * alpha
+    fy = cap if fy > cap else (-cap if fy < -cap else fy)
+    return fx, fy
+
+
+@njit
 def _forces(u, v, r, k, tau, mc, out):
     """Summed (Fx, Fy, Mz) of the four tyres at torques tau / k, into out[0:3]."""
     sfx = 0.0
     sfy = 0.0
     mz = 0.0
-    fmax2, fxmax, negca, veps, rw = mc[M_FMAX2], mc[M_FXMAX], mc[M_NEGCA], mc[M_VEPS], mc[M_RW]
     for i in range(4):
-        xi = mc[M_X0 + i]
-        yi = mc[M_Y0 + i]
-        ui = u - r * yi
-        vi = v + r * xi
-        a = abs(ui)
-        alpha = math.atan2(vi, a if a > veps else veps)
-        fx = tau[i] / k / rw
-        fx = fxmax if fx > fxmax else (-fxmax if fx < -fxmax else fx)
-        c2 = fmax2 - fx * fx
-        cap = math.sqrt(c2) if c2 > 0.0 else 0.0
-        fy = negca * alpha
-        fy = cap if fy > cap else (-cap if fy < -cap else fy)
+        fx, fy = _tyre(u, v, r, i, k, tau, mc)
         sfx += fx
         sfy += fy
-        mz += fy * xi - fx * yi
+        mz += fy * mc[M_X0 + i] - fx * mc[M_Y0 + i]
     out[0] = sfx
     out[1] = sfy
     out[2] = mz
@@ -153,25 +158,13 @@ def process_psd(x, tau, mc, tc, out):
     """SideslipUKF.process_psd: the (u, v, r) noise densities at x, into out[0:3]."""
     u, v, r = x[IU], x[IV], x[IR]
     k = _grip(x[IK], tc) if tc[T_GRIP] != 0.0 else 1.0
-    fmax2, fxmax, negca, veps, rw = mc[M_FMAX2], mc[M_FXMAX], mc[M_NEGCA], mc[M_VEPS], mc[M_RW]
     sfx = sfy = mzx = mzy = 0.0
     for i in range(4):
-        xi = mc[M_X0 + i]
-        yi = mc[M_Y0 + i]
-        ui = u - r * yi
-        vi = v + r * xi
-        a = abs(ui)
-        alpha = math.atan2(vi, a if a > veps else veps)
-        fx = tau[i] / k / rw
-        fx = fxmax if fx > fxmax else (-fxmax if fx < -fxmax else fx)
-        c2 = fmax2 - fx * fx
-        cap = math.sqrt(c2) if c2 > 0.0 else 0.0
-        fy = negca * alpha
-        fy = cap if fy > cap else (-cap if fy < -cap else fy)
+        fx, fy = _tyre(u, v, r, i, k, tau, mc)
         sfx += abs(fx)
         sfy += abs(fy)
-        mzx += abs(yi * fx)
-        mzy += abs(xi * fy)
+        mzx += abs(mc[M_Y0 + i] * fx)
+        mzy += abs(mc[M_X0 + i] * fy)
     c = 2.0 * tc[T_FORCE_TIME] * k * k
     ey, ex = tc[T_FORCE_ERR], tc[T_TORQUE_ERR]
     m, iz = mc[M_M], mc[M_IZ]
