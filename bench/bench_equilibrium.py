@@ -11,36 +11,26 @@ revision (e.g. 98645ce: 24-start SLSQP with finite differences).
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import math
 import os
 import statistics
-import subprocess
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
+from _baseline import module_at
 from vehicle_agent import equilibrium as eq
 from vehicle_agent.params import SIM
 
 # (u m/s, beta deg, r rad/s); the paper's two hold points first
 POINTS = [(2.0, -30.0, 2.8), (2.0, -20.0, 2.8), (1.5, -30.0, 2.8), (2.0, -40.0, 2.8), (2.4, -26.0, 2.8),
           (2.0, 30.0, -2.8), (2.0, -10.0, 2.8)]
-REPO = Path(__file__).resolve().parents[1]
 
 
 def baseline_module(rev: str):
-    """equilibrium.py as of git revision `rev`, imported inside the vehicle_agent package."""
-    src = subprocess.run(["git", "-C", str(REPO), "show", f"{rev}:vehicle_agent/equilibrium.py"],
-                         capture_output=True, text=True, check=True).stdout
-    spec = importlib.util.spec_from_loader("vehicle_agent._equilibrium_baseline", loader=None)
-    mod = importlib.util.module_from_spec(spec)
-    mod.__package__ = "vehicle_agent"
-    sys.modules[spec.name] = mod                # dataclasses look their module up there
-    exec(compile(src, f"{rev}:vehicle_agent/equilibrium.py", "exec"), mod.__dict__)
-    return mod
+    """vehicle_agent/equilibrium.py as of git revision rev, as a module beside the current one."""
+    return module_at(rev, "vehicle_agent/equilibrium.py")
 
 
 def times(fn, repeats: int) -> list[float]:

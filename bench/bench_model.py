@@ -12,21 +12,18 @@ and checked to give the same numbers.
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import math
 import os
 import statistics
-import subprocess
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
+from _baseline import module_at
 from vehicle_agent import model
 from vehicle_agent.params import SIM
 
-REPO = Path(__file__).resolve().parents[1]
 DT = 1e-3
 # a drifting state: u 2 m/s, beta -30 deg, r 2.8 rad/s, torques near the -30 deg equilibrium
 X0 = [0.0, 0.0, 0.3, 2.0, 2.0 * math.tan(math.radians(-30)), 2.8, 0.64, -0.01, -0.16, 0.62]
@@ -34,14 +31,8 @@ TAU = [0.6, 0.0, -0.2, 0.65]
 
 
 def baseline_model(rev: str):
-    src = subprocess.run(["git", "-C", str(REPO), "show", f"{rev}:vehicle_agent/model.py"],
-                         capture_output=True, text=True, check=True).stdout
-    spec = importlib.util.spec_from_loader("vehicle_agent._model_baseline", loader=None)
-    mod = importlib.util.module_from_spec(spec)
-    mod.__package__ = "vehicle_agent"
-    sys.modules[spec.name] = mod                # dataclasses look their module up there
-    exec(compile(src, f"{rev}:vehicle_agent/model.py", "exec"), mod.__dict__)
-    return mod
+    """vehicle_agent/model.py as of git revision rev, as a module beside the current one."""
+    return module_at(rev, "vehicle_agent/model.py")
 
 
 def per_call_us(fn, n: int, repeats: int) -> list[float]:

@@ -34,36 +34,25 @@ from __future__ import annotations
 
 import argparse
 import gc
-import importlib.util
 import math
 import os
-import subprocess
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
 from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter
 
+from _baseline import module_at
 from vehicle_agent import equilibrium, model
 from vehicle_agent.estimation import SideslipUKF, UkfMeasurement, UkfTuning
 from vehicle_agent.estimation import ukf as ukf_mod
 from vehicle_agent.params import SIM
 
 DT = 0.005
-REPO = Path(__file__).resolve().parents[1]
 
 
 def baseline_ukf(rev: str):
     """vehicle_agent/estimation/ukf.py as of git revision rev, as a module beside the current one."""
-    src = subprocess.run(["git", "-C", str(REPO), "show", f"{rev}:vehicle_agent/estimation/ukf.py"],
-                         capture_output=True, text=True, check=True).stdout
-    spec = importlib.util.spec_from_loader("vehicle_agent.estimation._ukf_baseline", loader=None)
-    mod = importlib.util.module_from_spec(spec)
-    mod.__package__ = "vehicle_agent.estimation"
-    sys.modules[spec.name] = mod                # dataclasses look their module up there
-    exec(compile(src, f"{rev}:vehicle_agent/estimation/ukf.py", "exec"), mod.__dict__)
-    return mod
+    return module_at(rev, "vehicle_agent/estimation/ukf.py")
 
 
 def drift_data(n: int, seed: int) -> np.ndarray:
