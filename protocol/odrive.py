@@ -761,22 +761,7 @@ def torques_frame(node_id: int, target_nm: float, estimate_nm: float,
 
 def feedback_frames(node_id: int, pos_rev: float, vel_rev_s: float, target_nm: float, estimate_nm: float,
                     limits: Limits = DEFAULT_LIMITS) -> list[tuple[int, bytes]]:
-    """``[encoder_estimates_frame(node_id, pos_rev, vel_rev_s, limits), torques_frame(node_id,
-    target_nm, estimate_nm, limits)]``: the pair an axis sends every feedback period, checked in one go."""
-    if (node_id.__class__ is int and 0 <= node_id <= NODE_ID_MAX and node_id not in RESERVED_NODE_IDS
-            and pos_rev.__class__ is float and vel_rev_s.__class__ is float and target_nm.__class__ is float
-            and estimate_nm.__class__ is float and pos_rev - pos_rev == 0.0 and vel_rev_s - vel_rev_s == 0.0
-            and target_nm - target_nm == 0.0 and estimate_nm - estimate_nm == 0.0):
-        try:
-            enc, tq = _F32x2.pack(pos_rev, vel_rev_s), _F32x2.pack(target_nm, estimate_nm)
-        except (OverflowError, struct.error):
-            pass
-        else:
-            b = _bounds(limits)
-            v = _F32x2.unpack(enc)[1]
-            t, e = _F32x2.unpack(tq)
-            if b.vel[0] <= v <= b.vel[1] and b.tq[0] <= t <= b.tq[1] and b.est[0] <= e <= b.est[1]:
-                return [(node_id << 5 | 0x09, enc), (node_id << 5 | 0x1C, tq)]
+    """The pair an axis sends every feedback period: encoder estimates, then torques."""
     return [encoder_estimates_frame(node_id, pos_rev, vel_rev_s, limits),
             torques_frame(node_id, target_nm, estimate_nm, limits)]
 
