@@ -392,20 +392,28 @@ def test_filter_started_mid_drift_converges(tuning):
 
 
 # ---------------------------------------------------------------- numerics and API
-def test_batched_matches_filterpy_per_point(tuning):
-    X = simulate(SIM, 2.6, drift_controller)[-120:]
-    S = sensors(SIM, X, Noise(), np.random.default_rng(9))
-    a = SideslipUKF(SIM, tuning, DT, batched=True)
-    b = SideslipUKF(SIM, tuning, DT, batched=False)
-    for f in (a, b):
-        f.reset(2.0, 0.0, 0.0)
+def _with_gaps(S):
+    """(k, row, UkfMeasurement) per sensor row, some with a missing ax or two missing wheels.
+
+    Partial sets must go through two filter implementations the same way.
+    """
     for k, s in enumerate(S):
         s = s.copy()
         if k % 7 == 3:
-            s[1] = np.nan                          # partial sets go through both paths the same way
+            s[1] = np.nan
         if k % 11 == 5:
             s[3:5] = np.nan
-        m = UkfMeasurement(s[0], s[1], s[2], s[3:7], tau=s[7:11])
+        yield k, s, UkfMeasurement(s[0], s[1], s[2], s[3:7], tau=s[7:11])
+
+
+def test_batched_matches_filterpy_per_point(tuning):
+    X = simulate(SIM, 2.6, drift_controller)[-120:]
+    S = sensors(SIM, X, Noise(), np.random.default_rng(9))
+    a = SideslipUKF(SIM, tuning, DT, batched=True, backend="filterpy")
+    b = SideslipUKF(SIM, tuning, DT, batched=False, backend="filterpy")
+    for f in (a, b):
+        f.reset(2.0, 0.0, 0.0)
+    for k, s, m in _with_gaps(S):
         for f in (a, b):
             f.update(m)
             f.predict(s[7:11], dt=DT * (1 + (k % 3)))
@@ -420,18 +428,12 @@ def test_batched_matches_filterpy_per_point(tuning):
 def test_compiled_kernel_matches_filterpy_backend(tuning, scheme, grip):
     """The shipped backend (ukf_kernel, compiled) is filterpy's UKF up to summation order, over a whole drift."""
     tun = tuning.with_(scheme=scheme, grip_enabled=grip)
-    X = simulate(SIM, 3.0, drift_controller)[::1]
+    X = simulate(SIM, 3.0, drift_controller)
     S = sensors(SIM, X, Noise(), np.random.default_rng(11))
     a = SideslipUKF(SIM, tun, DT, backend="kernel")
     b = SideslipUKF(SIM, tun, DT, backend="filterpy")
     worst_x = worst_nis = 0.0
-    for k, s in enumerate(S):
-        s = s.copy()
-        if k % 7 == 3:
-            s[1] = np.nan
-        if k % 11 == 5:
-            s[3:5] = np.nan
-        m = UkfMeasurement(s[0], s[1], s[2], s[3:7], tau=s[7:11])
+    for k, s, m in _with_gaps(S):
         for f in (a, b):
             f.update(m)
             f.predict(s[7:11], dt=DT * (1 + (k % 3)))
