@@ -26,7 +26,6 @@ import struct
 import subprocess
 import threading
 import time
-from collections.abc import Iterator
 
 import can
 import pytest
@@ -88,13 +87,6 @@ def rcvlist_filters(device: str = CHANNEL) -> list[tuple[int, int, int]]:
             if len(tok) >= 6 and tok[0] == device and re.fullmatch(r"[0-9a-fA-F]+", tok[1]):
                 out.append((int(tok[1], 16), int(tok[2], 16), int(tok[5])))
     return out
-
-
-@pytest.fixture
-def link_up() -> Iterator[None]:
-    _ip("up")
-    yield
-    _ip("up")
 
 
 @pytest.fixture

@@ -59,14 +59,6 @@ def _frame(i: int, arb_id: int = DATA_ID) -> can.Message:
 
 
 @pytest.fixture
-def link_up() -> Iterator[None]:
-    """Every test starts and ends with vcan0 up, even if one fails while it is down."""
-    _ip("up")
-    yield
-    _ip("up")
-
-
-@pytest.fixture
 def buses(link_up) -> Iterator[tuple[can.BusABC, can.BusABC]]:
     """(tx, rx): two sockets on vcan0; rx has kernel filters, both have error frames on."""
     tx = _bus()
