@@ -22,7 +22,7 @@ from vehicle_agent.odrive_driver import ODriveDriver
 from vehicle_agent.params import SIM, VehicleParams
 
 from .imu_emu import ImuEmuConfig
-from .runlog import RunLog
+from .runlog import RunLog, car_metadata
 from .virtual_car import CarConfig, VirtualCar
 
 
@@ -130,6 +130,7 @@ class LockstepRun:
             "plant_hz": rc.plant_hz, "profile": rc.params.name, "plan_overrides": _json.dumps(rc.plan_overrides),
             "faults": " ".join(str(f) for f in rc.faults),
             "plant_mu": (rc.plant_params or rc.params).mu, "plant_C_alpha": (rc.plant_params or rc.params).C_alpha,
+            **car_metadata(rc.params, rc.plant_params),
         }) if out else None
         # buses after the log: a log that cannot be opened must not leak two bus members
         chan = rc.bus_channel or f"lockstep-{id(self)}"

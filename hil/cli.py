@@ -17,8 +17,8 @@ def cmd_sim(a) -> int:
 
     print(f"hil sim {a.scenario}: seed {a.seed}, noise {'on' if a.noise == 'on' else 'off'} -> {a.out}",
           file=sys.stderr)
-    run_sim(a.scenario, a.out, seed=a.seed, noise=a.noise == "on", vehicle_id=a.vehicle,
-            control_hz=a.control_hz, progress=None if a.quiet else _progress)
+    run_sim(a.scenario, a.out, seed=a.seed, noise=a.noise == "on", vehicle_id=a.vehicle, params=a.profile,
+            plant_params=_plant_params(a), control_hz=a.control_hz, progress=None if a.quiet else _progress)
     if not a.quiet:
         print(report(a.out)[0])
     return 0
@@ -38,15 +38,69 @@ def cmd_report(a) -> int:
     return 0
 
 
-def _plant_params(a):
-    from vehicle_agent.params import SIM
+def _plant_assignment(text: str):
+    """argparse type of --plant NAME=VALUE: checked against vehicle_agent.params.FIELDS at parse time."""
+    from vehicle_agent.params import ParamError, parse_assignment
 
-    kw = {}
-    if a.plant_mu is not None:
+    try:
+        return parse_assignment(text)
+    except ParamError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
+def _field_value(name: str):
+    """argparse type of the --plant-mu / --plant-calpha aliases: the same check as --plant NAME=VALUE."""
+    def conv(text: str) -> float:
+        from vehicle_agent.params import ParamError, check_field
+
+        try:
+            return check_field(name, float(text))
+        except ValueError as e:
+            raise argparse.ArgumentTypeError(str(e) if isinstance(e, ParamError) else f"{name}={text!r}: not a number")
+    conv.__name__ = name
+    return conv
+
+
+def _profile_arg(text: str):
+    from vehicle_agent.profiles import ProfileError, resolve
+
+    try:
+        return resolve(text)
+    except ProfileError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
+def plant_overrides(a) -> dict:
+    """--plant NAME=VALUE (repeatable) merged with its aliases --plant-mu / --plant-calpha (the aliases win)."""
+    kw = dict(getattr(a, "plant", None) or ())
+    if getattr(a, "plant_mu", None) is not None:
         kw["mu"] = a.plant_mu
-    if a.plant_calpha is not None:
+    if getattr(a, "plant_calpha", None) is not None:
         kw["C_alpha"] = a.plant_calpha
-    return SIM.with_(**kw) if kw else None
+    return kw
+
+
+def _plant_params(a):
+    """The virtual car: the agent's profile with the --plant overrides (None: the same car as the agent)."""
+    from vehicle_agent.params import with_overrides
+
+    kw = plant_overrides(a)
+    return with_overrides(a.profile, kw) if kw else None
+
+
+def add_car_args(p: argparse.ArgumentParser) -> None:
+    """--profile and the plant overrides, one syntax for every runner (DESIGN.md: cars that differ)."""
+    from vehicle_agent.params import SIM, field_names
+
+    p.add_argument("--profile", type=_profile_arg, default=SIM, metavar="NAME|FILE.toml",
+                   help="the agent's vehicle profile: sim, hardware or a profile file (default sim); the virtual "
+                   "car starts as the same car")
+    p.add_argument("--plant", type=_plant_assignment, action="append", default=[], metavar="NAME=VALUE",
+                   help=f"change the virtual car only (repeatable; the agent keeps its profile); NAME one of "
+                   f"{field_names()}")
+    p.add_argument("--plant-mu", type=_field_value("mu"), default=None, help="alias of --plant mu=VALUE")
+    p.add_argument("--plant-calpha", type=_field_value("C_alpha"), default=None,
+                   help="alias of --plant C_alpha=VALUE [N/rad]")
 
 
 def cmd_run(a) -> int:
@@ -59,7 +113,8 @@ def cmd_run(a) -> int:
         print(f"hil run: {e}", file=sys.stderr)
         return 2
     rc = RunConfig(scenario=a.scenario, seed=a.seed, vehicle_id=a.vehicle, control_hz=a.control_hz, imu=a.imu,
-                   imu_latency_s=a.imu_latency_ms * 1e-3, plant_params=_plant_params(a), estimator=a.estimator,
+                   imu_latency_s=a.imu_latency_ms * 1e-3, params=a.profile, plant_params=_plant_params(a),
+                   estimator=a.estimator,
                    bus_interface=a.bus, faults=faults)
     print(f"hil run {a.scenario}: seed {a.seed}, imu {a.imu}, bus {a.bus}, estimator {a.estimator} -> {a.out}",
           file=sys.stderr)
@@ -87,7 +142,7 @@ def cmd_plant(a) -> int:
     print(f"hil plant: virtual car {a.vehicle} on {a.can} (time scale {a.time_scale})", file=sys.stderr, flush=True)
     try:
         rt = run_plant(a.can, a.vehicle, a.seed, a.imu, a.time_scale, a.duration, a.out, tuple(a.zenoh_connect),
-                       tuple(a.zenoh_listen), _plant_params(a), stop)
+                       tuple(a.zenoh_listen), _plant_params(a) or a.profile, stop)
     except BusOpenError as e:
         print(f"hil plant: {e}", file=sys.stderr)
         return 1
@@ -99,7 +154,8 @@ def cmd_demo(a) -> int:
     from .demo import run_demo
 
     try:
-        r = run_demo(a.manoeuvre, a.duration, a.out, a.headless, a.seed, a.imu, hold_s=a.hold)
+        r = run_demo(a.manoeuvre, a.duration, a.out, a.headless, a.seed, a.imu, hold_s=a.hold, params=a.profile,
+                     plant_params=_plant_params(a))
     except (RuntimeError, OSError, ValueError) as e:
         print(f"hil demo: {e}", file=sys.stderr)
         return 1
@@ -127,6 +183,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--noise", choices=["on", "off"], default="on", help="sensor noise (default on)")
     p.add_argument("--vehicle", default="car0", help="vehicle id in the log's topics (default car0)")
     p.add_argument("--control-hz", type=int, default=200, help="controller rate (default 200; plant runs at 1 kHz)")
+    add_car_args(p)
     p.add_argument("--quiet", action="store_true", help="no progress and no table")
     p.set_defaults(func=cmd_sim)
 
@@ -143,9 +200,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="IMU model: ideal (quantisation only), default (white noise), realistic (+ turn-on "
                    "bias and bias random walk)")
     p.add_argument("--imu-latency-ms", type=float, default=0.0, help="delay on every IMU sample [ms]")
-    p.add_argument("--plant-mu", type=float, default=None, help="truth plant friction (agent keeps 0.85)")
-    p.add_argument("--plant-calpha", type=float, default=None, help="truth plant cornering stiffness [N/rad] "
-                   "(agent keeps 46)")
+    add_car_args(p)
     p.add_argument("--estimator", choices=["ukf", "none"], default="ukf", help="agent's sideslip estimator")
     p.add_argument("--bus", choices=["lockstep", "virtual"], default="lockstep",
                    help="python-can interface: lockstep (no threads, fast) or virtual (python-can's)")
@@ -169,6 +224,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="sensor noise seed")
     p.add_argument("--imu", choices=["ideal", "default", "realistic"], default="default", help="IMU model")
     p.add_argument("--hold", type=float, default=None, help="hold phase length [s] (default: the parameter file's)")
+    add_car_args(p)
     p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser("plant", help="only the virtual car (plant + ODrive and IMU emulators), in real time",
@@ -178,8 +234,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--vehicle", default="car0", help="vehicle id for the truth topic (default car0)")
     p.add_argument("--seed", type=int, default=0, help="sensor noise seed")
     p.add_argument("--imu", choices=["ideal", "default", "realistic"], default="default", help="IMU model")
-    p.add_argument("--plant-mu", type=float, default=None, help="truth plant friction")
-    p.add_argument("--plant-calpha", type=float, default=None, help="truth plant cornering stiffness [N/rad]")
+    add_car_args(p)
     p.add_argument("--time-scale", type=float, default=1.0, help="slow the clock (e.g. 0.1 under emulation)")
     p.add_argument("--duration", type=float, default=None, help="stop after this many (scaled) seconds")
     p.add_argument("--out", default=None, help="write truth to this MCAP file")

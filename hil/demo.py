@@ -33,11 +33,12 @@ def _gs(*args: str) -> list[str]:
 
 def run_demo(manoeuvre: str = "figure-eight", duration: float = 40.0, out: Optional[str] = None,
              headless: bool = True, seed: int = 0, imu: str = "default", vehicle: str = "car0",
-             log=print, hold_s: Optional[float] = None) -> dict:
+             log=print, hold_s: Optional[float] = None, params=None, plant_params=None) -> dict:
     from vehicle_agent.can_io import CanIO, open_bus
     from vehicle_agent.clock import MonotonicClock
     from vehicle_agent.loop import Agent, AgentConfig
     from vehicle_agent.odrive_driver import ODriveDriver
+    from vehicle_agent.params import SIM
     from vehicle_agent.telemetry import AgentLink, LinkConfig
 
     from .plant_rt import PlantSession
@@ -56,11 +57,14 @@ def run_demo(manoeuvre: str = "figure-eight", duration: float = 40.0, out: Optio
     # The car is advanced by the agent's own thread just before each control period: two Python
     # threads on a loaded host starve each other for 100 ms at a time (the agent then rightly
     # faults on stale heartbeats), while one thread keeps the car exactly on the real-time clock.
-    plant = PlantSession(chan, vehicle, seed, imu, zenoh_listen=(ep_truth,), clock=clock)
+    params = params or SIM
+    plant = PlantSession(chan, vehicle, seed, imu, zenoh_listen=(ep_truth,), plant_params=plant_params or params,
+                         clock=clock)
     link = AgentLink(LinkConfig(vehicle_id=vehicle, listen=(ep,)), clock_ns=lambda: int(clock.now() * 1e9))
     over = (("hold_s", hold_s),) if hold_s else ()
-    agent = Agent(AgentConfig(vehicle_id=vehicle, plan_overrides=over), CanIO(open_bus(chan), ODriveDriver()), link,
-                  clock)
+    driver = ODriveDriver(gear_ratio=params.gear_ratio, wheel_dir=params.wheel_dir, wheel_tau_max=params.tau_max)
+    agent = Agent(AgentConfig(vehicle_id=vehicle, params=params, plan_overrides=over), CanIO(open_bus(chan), driver),
+                  link, clock)
     agent_step = agent.step
 
     def step():

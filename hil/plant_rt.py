@@ -18,8 +18,9 @@ from typing import Callable, Optional
 
 from protocol import keys, messages as msg
 from vehicle_agent.clock import MonotonicClock
+from vehicle_agent.params import SIM
 
-from .runlog import RunLog
+from .runlog import RunLog, car_metadata
 from .virtual_car import CarConfig, VirtualCar
 
 
@@ -83,7 +84,6 @@ class PlantSession:
                  time_scale: float = 1.0, out: Optional[str] = None, zenoh_connect: tuple = (),
                  zenoh_listen: tuple = (), plant_params=None, clock: Optional[MonotonicClock] = None):
         from vehicle_agent.can_io import open_bus
-        from vehicle_agent.params import SIM
 
         from .imu_emu import ImuEmuConfig
 
@@ -91,8 +91,8 @@ class PlantSession:
         self.clock = clock or MonotonicClock(time_scale)
         car = VirtualCar(CarConfig(params=plant_params or SIM, seed=seed, imu=ImuEmuConfig.mode(imu)), self.bus,
                          t0=self.clock.now())
-        self.log = RunLog(out, vehicle_id, metadata={"runner": "hil plant (real time)", "channel": channel}) \
-            if out else None
+        self.log = RunLog(out, vehicle_id, metadata={"runner": "hil plant (real time)", "channel": channel,
+                                                     **car_metadata(SIM, plant_params)}) if out else None
         self.pub = TruthPublisher(vehicle_id, list(zenoh_connect), list(zenoh_listen)) \
             if (zenoh_connect or zenoh_listen) else None
         self._seq = 0

@@ -544,6 +544,15 @@ def _profile(log: ReplayLog):
     name = log.meta.get("profile")
     if name is None:
         return SIM
+    if "profile_params" in log.meta:  # a profile file's car: rebuilt from its fields, the file may be gone
+        from vehicle_agent.params import PROFILES, with_overrides
+
+        try:
+            fields = json.loads(log.meta["profile_params"])
+            base = PROFILES.get(name, SIM)
+            return with_overrides(base.with_(name=name), fields)
+        except ValueError as e:
+            raise ReplayError(f"metadata profile_params: {e}") from None
     try:
         return profile(name)
     except ValueError as e:
@@ -793,13 +802,24 @@ def plant_config(log: ReplayLog, seed: Optional[int] = None):
     from .imu_emu import ImuEmuConfig
     from .virtual_car import CarConfig
 
+    from vehicle_agent.params import with_overrides
+
     meta = log.meta
     kw = {}
-    for key, attr in (("plant_mu", "mu"), ("plant_C_alpha", "C_alpha")):
-        if key in meta:
-            kw[attr] = float(meta[key])
+    if "plant" in meta:  # the --plant overrides (JSON), which include the old plant_mu / plant_C_alpha
+        try:
+            kw = json.loads(meta["plant"])
+        except ValueError as e:
+            raise ReplayError(f"metadata plant: {e}") from None
+    else:
+        for key, attr in (("plant_mu", "mu"), ("plant_C_alpha", "C_alpha")):
+            if key in meta:
+                kw[attr] = float(meta[key])
     base = _profile(log)
-    params = base.with_(**kw) if kw else base
+    try:
+        params = with_overrides(base, kw)
+    except ValueError as e:
+        raise ReplayError(f"metadata plant: {e}") from None
     try:
         imu = ImuEmuConfig.mode(meta.get("imu", "default"), float(meta.get("imu_latency_s", 0.0)))
     except ValueError as e:

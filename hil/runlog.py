@@ -21,6 +21,26 @@ from .metrics import RunSeries
 _can_frame_json = msg.can_frame_json
 
 
+def car_metadata(params, plant_params=None) -> dict:
+    """The cars of a run as JSON metadata, so a replay rebuilds both (DESIGN.md: cars that differ).
+
+    `profile_params`: the agent's physical fields (a profile file's car is
+    rebuilt from these, not from a path that may be gone); `plant`: only the
+    fields where the virtual car differs from the agent's profile -- the
+    `--plant NAME=VALUE` overrides. Both are for scoring and replay, never
+    for the agent.
+    """
+    import json
+
+    from vehicle_agent.params import physical_dict
+
+    mine = physical_dict(params)
+    plant = physical_dict(plant_params) if plant_params is not None else mine
+    diff = {k: v for k, v in plant.items() if v != mine[k]}
+    return {"profile_params": json.dumps(mine, separators=(",", ":")),
+            "plant": json.dumps(diff, separators=(",", ":"))}
+
+
 class RunLog:
     """Thin writer for one run; `now_s` is the simulated clock.
 

@@ -10,7 +10,7 @@ from vehicle_agent import manoeuvres
 from vehicle_agent.params import SIM, VehicleParams
 
 from . import lockstep
-from .runlog import RunLog
+from .runlog import RunLog, car_metadata
 from .sensors import NoiseParams
 
 
@@ -25,7 +25,8 @@ def run_sim(scenario: str, out: str, seed: int = 0, noise: bool = True, vehicle_
                             params=params, plant_params=plant_params)
     log = RunLog(out, vehicle_id, metadata={"scenario": scenario, "seed": seed, "noise": noise,
                                             "runner": "hil sim (lockstep, no CAN)", "profile": params.name,
-                                            "control_hz": control_hz, "plant_hz": plant_hz})
+                                            "control_hz": control_hz, "plant_hz": plant_hz,
+                                            **car_metadata(params, plant_params)})
     total = sum(s.duration for s in plan.segments)
     next_tick = [0.0]
     State, TorqueCmd, Ref = msg.State, msg.TorqueCmd, msg.Ref

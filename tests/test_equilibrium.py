@@ -189,11 +189,31 @@ def test_bad_warm_start_raises_value_error():
         eq.solve(2.0, -0.5, 2.8, warm=[0.1, 0.2])
 
 
-@pytest.mark.parametrize("argv", [["--u", "4", "--beta-deg", "-30", "--r", "5"],
-                                  ["--u", "nan", "--beta-deg", "-30", "--r", "2.8"],
-                                  ["--u", "2", "--beta-deg", "-20", "--r", "2.8", "--profile", "nope"]])
-def test_cli_errors_are_one_line_and_non_zero(argv):
+@pytest.mark.parametrize("argv,code", [
+    (["--u", "4", "--beta-deg", "-30", "--r", "5"], 1),  # no such drift: an answer, exit 1
+    (["--u", "2", "--beta-deg", "-20", "--r", "2.8", "--param", "mu=0.72"], 1),  # the circle on a slippery car
+    (["--u", "nan", "--beta-deg", "-30", "--r", "2.8"], 2),  # usage errors: exit 2
+    (["--u", "2", "--beta-deg", "-20", "--r", "2.8", "--profile", "nope"], 2),
+    (["--u", "2", "--beta-deg", "-20", "--r", "2.8", "--param", "grip=0.9"], 2),
+    (["--u", "2", "--beta-deg", "-20", "--r", "2.8", "--param", "mu=-1"], 2),
+    (["--u", "2", "--beta-deg", "-20", "--r", "2.8", "--param", "mu=abc"], 2),
+])
+def test_cli_errors_are_one_line_and_non_zero(argv, code):
     out = subprocess.run([sys.executable, "-m", "vehicle_agent.equilibrium", *argv], capture_output=True, text=True)
-    assert out.returncode == 1
+    assert out.returncode == code
     assert out.stdout == ""
-    assert out.stderr.startswith("error: ") and out.stderr.count("\n") == 1 and "Traceback" not in out.stderr
+    assert "error: " in out.stderr and out.stderr.count("\n") == 1 and "Traceback" not in out.stderr
+    if "grip=0.9" in argv:
+        assert "valid: m, Iz" in out.stderr
+
+
+def test_cli_param_changes_the_answer():
+    """--param reaches the solver: the circle exists on a grippy car and its torques differ from nominal."""
+    def tau(*extra):
+        out = subprocess.run([sys.executable, "-m", "vehicle_agent.equilibrium", "--u", "2", "--beta-deg", "-20",
+                              "--r", "2.8", "--json", *extra], capture_output=True, text=True)
+        assert out.returncode == 0, out.stderr
+        return json.loads(out.stdout)["tau"]
+
+    nominal, grippy = tau(), tau("--param", "mu=0.95", "--param", "C_alpha=50")
+    assert max(abs(a - b) for a, b in zip(nominal, grippy)) > 0.02

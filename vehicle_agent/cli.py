@@ -27,8 +27,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable; overrides --config)")
     ap.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
                     help="Zenoh endpoint to connect to (repeatable; overrides --config)")
-    ap.add_argument("--profile", default="sim", choices=["sim", "hardware"],
-                    help="vehicle profile: sim (tau_max 0.8 N m) or hardware (1.2 N m)")
+    ap.add_argument("--profile", default="sim", metavar="NAME|FILE.toml",
+                    help="vehicle profile: sim (tau_max 0.8 N m), hardware (1.2 N m) or a profile file (hil fit --out)")
     ap.add_argument("--control-hz", type=int, default=200, help="control rate [Hz] (default 200)")
     ap.add_argument("--estimator", choices=["ukf", "none"], default="ukf", help="sideslip estimator (default ukf)")
     ap.add_argument("--time-scale", type=float, default=1.0,
@@ -42,14 +42,18 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    a = build_parser().parse_args(argv)
+    ap = build_parser()
+    a = ap.parse_args(argv)
+    from .profiles import ProfileError, resolve
+
+    try:
+        p = resolve(a.profile)  # before the bus opens: a bad profile never gets near the car
+    except ProfileError as e:
+        ap.error(f"--profile: {e}")
     from .can_io import BusOpenError, CanIO, open_bus
     from .clock import MonotonicClock
     from .loop import Agent, AgentConfig
     from .odrive_driver import ODriveDriver
-    from .params import profile
-
-    p = profile(a.profile)
     try:
         clock = MonotonicClock(a.time_scale)
     except ValueError as e:

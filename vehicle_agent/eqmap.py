@@ -382,7 +382,7 @@ def _parser() -> argparse.ArgumentParser:
     bp = sub.add_parser("build", help="solve a (u, beta) grid at one yaw rate and write the map file")
     bp.add_argument("--r", type=float, required=True, help="yaw rate |r*| [rad/s] (> 0); the mirror serves -r")
     bp.add_argument("--out", required=True, help="output file (.npz)")
-    bp.add_argument("--profile", default="sim", help="vehicle profile: sim or hardware (default sim)")
+    bp.add_argument("--profile", default="sim", help="vehicle profile: sim, hardware or a profile file (default sim)")
     bp.add_argument("--u-min", type=float, default=1.5, help="lowest speed u* [m/s] (default 1.5)")
     bp.add_argument("--u-max", type=float, default=2.5, help="highest speed u* [m/s] (default 2.5)")
     bp.add_argument("--u-step", type=float, default=0.05, help="speed grid step [m/s] (default 0.05)")
@@ -410,7 +410,7 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from .params import profile
+    from .profiles import ProfileError, resolve as profile
 
     a = _parser().parse_args(argv)
     try:
@@ -432,6 +432,9 @@ def main(argv: list[str] | None = None) -> int:
         else:
             t = EquilibriumMap.load(a.path).tau(a.u, math.radians(a.beta_deg), a.r_sign)
             print(json.dumps({"tau": list(t)}))
+    except ProfileError as exc:
+        print(f"python -m vehicle_agent.eqmap: error: --profile: {exc}", file=sys.stderr)
+        return 2
     except (MapError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1

@@ -409,18 +409,32 @@ def solve(
 
 
 def main(argv: list[str] | None = None) -> int:
-    from .params import profile
+    from protocol.cli import OneLineParser
 
-    ap = argparse.ArgumentParser(prog="python -m vehicle_agent.equilibrium",
-                                 description="Solve the paper's drift equilibrium for (u, beta, r).")
+    from .params import ParamError, field_names, parse_assignments, with_overrides
+    from .profiles import ProfileError, resolve
+
+    ap = OneLineParser(prog="python -m vehicle_agent.equilibrium",
+                       description="Solve the paper's drift equilibrium for (u, beta, r) on a car: does this drift "
+                       "exist, and with which torques? Exit 0 with the torques, 1 if no equilibrium exists.")
     ap.add_argument("--u", type=float, required=True, help="longitudinal speed u* [m/s]")
     ap.add_argument("--beta-deg", type=float, required=True, help="sideslip beta* [deg]; CCW drift (r>0) has beta<0")
     ap.add_argument("--r", type=float, required=True, help="yaw rate r* [rad/s], positive CCW")
-    ap.add_argument("--profile", default="sim", help="vehicle profile: sim (tau_max 0.8) or hardware (1.2)")
+    ap.add_argument("--profile", default="sim", help="vehicle profile: sim (tau_max 0.8), hardware (1.2) or a "
+                    "profile file (.toml)")
+    ap.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                    help=f"change one physical field of the profile (repeatable); NAME one of {field_names()}")
     ap.add_argument("--json", action="store_true", help="print one JSON object (SI units)")
     a = ap.parse_args(argv)
+    for name, v in (("--u", a.u), ("--beta-deg", a.beta_deg), ("--r", a.r)):
+        if not math.isfinite(v):
+            ap.error(f"{name} {v}: must be finite")
     try:
-        e = solve(a.u, math.radians(a.beta_deg), a.r, profile(a.profile))
+        p = with_overrides(resolve(a.profile), parse_assignments(a.param))
+    except (ParamError, ProfileError) as exc:
+        ap.error(str(exc))
+    try:
+        e = solve(a.u, math.radians(a.beta_deg), a.r, p)
     except (InfeasibleEquilibrium, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
