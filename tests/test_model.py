@@ -98,8 +98,8 @@ def test_batch_matches_scalar():
         np.testing.assert_allclose(b[i], model.rk4_step(P, xs[i], tc[i], 1e-3), atol=1e-12)
 
 
-def test_flat_kernel_matches_reference_functions():
-    """The flat hot-path derivative equals the term-by-term functions."""
+def test_derivatives_are_the_term_by_term_functions():
+    """derivatives() is kinematics + body_accel + motor_rate, nothing else."""
     rng = np.random.default_rng(1)
     for _ in range(50):
         x = list(rng.normal(size=10) * [1, 1, 3, 2, 1, 3, 0.6, 0.6, 0.6, 0.6])
@@ -108,26 +108,54 @@ def test_flat_kernel_matches_reference_functions():
         du, dv, dr, _, _ = model.body_accel(P, x[3], x[4], x[5], x[6:10])
         ref = [x[3] * math.cos(x[2]) - x[4] * math.sin(x[2]), x[3] * math.sin(x[2]) + x[4] * math.cos(x[2]),
                x[5], du, dv, dr] + [model.motor_rate(P, x[6 + i], tc[i]) for i in range(4)]
-        np.testing.assert_allclose(d, ref, rtol=1e-12, atol=1e-12)
+        assert d == ref
 
 
-def test_compiled_rk4_is_bit_for_bit_the_interpreted_step():
-    """The plant's compiled step (model_kernel) must reproduce model.rk4_step exactly, saturations included."""
+def _random_cases(rng, n):
+    for _ in range(n):
+        x = np.concatenate([rng.uniform(-5, 5, 6), rng.uniform(-1.5, 1.5, 4)])
+        if rng.random() < 0.2:
+            x[3] = rng.uniform(-0.1, 0.1)   # below v_eps: the slip-angle floor
+        c = rng.uniform(-2.0, 2.0, 4)       # beyond tau_max: the command clip
+        yield x, c, float(rng.choice([1e-3, 5e-3, 0.05]))
+
+
+def test_kernel_layer_matches_the_readable_step():
+    """The plant's fast step (model_kernel) is model.rk4_step, saturations included, to rounding."""
     from vehicle_agent import model_kernel as mk
 
     rng = np.random.default_rng(7)
     for p in (SIM, HARDWARE, SIM.with_(mu=0.72, C_alpha=37.0)):
         k = mk.consts(p)
-        for _ in range(3000):
-            x = np.concatenate([rng.uniform(-5, 5, 6), rng.uniform(-1.5, 1.5, 4)])
-            if rng.random() < 0.2:
-                x[3] = rng.uniform(-0.1, 0.1)   # below v_eps: the slip-angle floor
-            c = rng.uniform(-2.0, 2.0, 4)       # beyond tau_max: the command clip
-            dt = float(rng.choice([1e-3, 5e-3, 0.05]))
+        for x, c, dt in _random_cases(rng, 1000):
             ref = model.rk4_step(p, x.tolist(), c.tolist(), dt)
             xa = x.copy()
             mk.rk4_inplace(xa, c, dt, k, 1)
-            assert xa.tolist() == ref
+            np.testing.assert_allclose(xa, ref, rtol=1e-12, atol=1e-12)
+
+
+def test_compiled_kernel_is_bit_for_bit_the_interpreted_kernel():
+    """With numba, the compiled step gives exactly the floats of the same code run interpreted
+    (what DRIFT_NO_JIT=1 runs), so logs do not depend on whether numba is installed."""
+    from vehicle_agent import model_kernel as mk
+
+    if not hasattr(mk.rk4_inplace, "py_func"):
+        pytest.skip("numba is off: the kernel runs interpreted, there is no second form to compare")
+    rng = np.random.default_rng(8)
+    k = mk.consts(SIM.with_(mu=0.9))
+    for x, c, dt in _random_cases(rng, 2000):
+        xa = x.copy()
+        mk.rk4_inplace(xa, c, dt, k, 1)
+        # the interpreted kernel: rk4's Python body with its callees' Python bodies
+        g = mk.rk4.py_func.__globals__
+        saved = {n: g[n] for n in ("_stage", "_clip_tau", "_wheel", "_rate")}
+        try:
+            for n in saved:
+                g[n] = saved[n].py_func
+            ref = mk.rk4.py_func(*x.tolist(), *c.tolist(), dt, k)
+        finally:
+            g.update(saved)
+        assert xa.tolist() == list(ref)
 
 
 def test_plant_matches_reference_with_disabled_axes():
@@ -143,8 +171,8 @@ def test_plant_matches_reference_with_disabled_axes():
         r[7] = 0.0
         r = model.rk4_step(SIM, r, [0.7, 0.0, -0.2, 0.9], 1e-3)
         r[7] = 0.0
-        ref = r
-        assert pl.x == ref
+        np.testing.assert_allclose(pl.x, r, rtol=1e-12, atol=1e-12)
+        ref = pl.x
         assert all(type(v) is float for v in pl.x)
     with pytest.raises(ValueError):
         pl.x = [0.0] * 9

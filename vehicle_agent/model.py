@@ -72,184 +72,29 @@ def motor_rate(p: VehicleParams, tau: float, tau_cmd: float) -> float:
 
 
 def derivatives(p: VehicleParams, x: Sequence[float], tau_cmd: Sequence[float]) -> list[float]:
-    """dx/dt of the full 10-state model."""
-    return _kernel(p)[0](x, tau_cmd)
+    """dx/dt of the full 10-state model (paper eqs. kinematics .. motor_lag), term by term."""
+    psi, u, v, r = x[2], x[3], x[4], x[5]
+    du, dv, dr, _, _ = body_accel(p, u, v, r, x[6:10])
+    c, s = math.cos(psi), math.sin(psi)
+    return [u * c - v * s, u * s + v * c, r, du, dv, dr] + [motor_rate(p, x[6 + i], tau_cmd[i]) for i in range(4)]
 
 
 def rk4_step(p: VehicleParams, x: Sequence[float], tau_cmd: Sequence[float], dt: float) -> list[float]:
-    """One fixed RK4 step; torques are clipped to |tau| <= tau_max afterwards (motor_limit)."""
-    return _kernel(p)[1](x, tau_cmd, dt)
+    """One fixed RK4 step; torques are clipped to |tau| <= tau_max afterwards (motor_limit).
 
-
-_KERNELS: dict = {}
-_KERNELS_BY_ID: dict = {}  # id(p) -> (p, kernels): hashing the 17-field dataclass costs more than a step
-
-
-def _kernel(p: VehicleParams):
-    hit = _KERNELS_BY_ID.get(id(p))
-    if hit is not None and hit[0] is p:
-        return hit[1]
-    k = _kernel_of(p)
-    if len(_KERNELS_BY_ID) > 64:
-        _KERNELS_BY_ID.clear()
-    _KERNELS_BY_ID[id(p)] = (p, k)  # (the entry keeps p alive, so its id is not reused)
-    return k
-
-
-# One RK4 stage of the flat kernel, the derivative of `deriv` below written
-# out on locals: the same operations in the same order (so the same bits),
-# without deriv's four wheel() and mrate() calls and its list. X and Y are
-# not inputs of the derivative, so their stage states are never formed.
-_WHEEL_SRC = """
-    ui = {u} - {r} * y{i}
-    vi = {v} + {r} * x{i}
-    a = ui if ui >= 0.0 else -ui
-    alpha = atan2(vi, a if a > veps else veps)
-    fx{i} = {t} * inv_rw
-    if fx{i} > fxmax:
-        fx{i} = fxmax
-    elif fx{i} < -fxmax:
-        fx{i} = -fxmax
-    cap2 = fmax2 - fx{i} * fx{i}
-    cap = sqrt(cap2) if cap2 > 0.0 else 0.0
-    fy{i} = -ca * alpha
-    if fy{i} > cap:
-        fy{i} = cap
-    elif fy{i} < -cap:
-        fy{i} = -cap"""
-
-_STAGE_SRC = """{wheels}
-    c = cos({p})
-    s = sin({p})
-    kX{k} = {u} * c - {v} * s
-    kY{k} = {u} * s + {v} * c
-    kp{k} = {r}
-    ku{k} = (fx1 + fx2 + fx3 + fx4) * inv_m + {v} * {r}
-    kv{k} = (fy1 + fy2 + fy3 + fy4) * inv_m - {u} * {r}
-    kr{k} = (x1 * fy1 - y1 * fx1 + x2 * fy2 - y2 * fx2 + x3 * fy3 - y3 * fx3 + x4 * fy4 - y4 * fx4) * inv_iz
-{rates}"""
-
-_RATE_SRC = """
-    d = (cmd{i} - {t}) * inv_tm
-    kt{i}{k} = rmax if d > rmax else (-rmax if d < -rmax else d)"""
-
-
-def _flat_rk4(**consts):
-    """rk4(x, tc, dt) of _kernel, generated once from the stage template above."""
-    names = ("p", "u", "v", "r", "t1", "t2", "t3", "t4")
-    keys = ("kp", "ku", "kv", "kr", "kt1", "kt2", "kt3", "kt4")
-    lines = ["def rk4(x, tc, dt):",
-             "    X, Y, p, u, v, r, t1, t2, t3, t4 = x",
-             "    h2 = 0.5 * dt"]
-    for i in range(1, 5):  # the command clip of mrate: the same every stage
-        lines += [f"    cmd{i} = tc[{i - 1}]", f"    if cmd{i} > tmax:", f"        cmd{i} = tmax",
-                  f"    elif cmd{i} < -tmax:", f"        cmd{i} = -tmax"]
-    for k, (h, src) in enumerate(((None, None), ("h2", 1), ("h2", 2), ("dt", 3)), start=1):
-        if h is None:
-            st = dict(zip(names, names))
-        else:  # stage state x + h * k_prev (only the components the derivative reads)
-            st = {}
-            for nm, key in zip(names, keys):
-                st[nm] = f"s{nm}{k}"
-                lines.append(f"    s{nm}{k} = {nm} + {h} * {key}{src}")
-        wheels = "".join(_WHEEL_SRC.format(i=i, u=st["u"], v=st["v"], r=st["r"], t=st[f"t{i}"]) for i in range(1, 5))
-        rates = "".join(_RATE_SRC.format(i=i, t=st[f"t{i}"], k=k) for i in range(1, 5))
-        lines.append(_STAGE_SRC.format(wheels=wheels, rates=rates, k=k, p=st["p"], u=st["u"], v=st["v"], r=st["r"]))
-    lines.append("    h6 = dt / 6.0")
-    outs = []
-    for nm, key in zip(("X", "Y") + names, ("kX", "kY") + keys):
-        lines.append(f"    n_{nm} = {nm} + h6 * ({key}1 + 2.0 * {key}2 + 2.0 * {key}3 + {key}4)")
-        outs.append(f"n_{nm}")
-    for i in range(1, 5):
-        lines += [f"    if n_t{i} > tmax:", f"        n_t{i} = tmax", f"    elif n_t{i} < -tmax:", f"        n_t{i} = -tmax"]
-    lines.append(f"    return [{', '.join(outs)}]")
-    ns = dict(consts, atan2=math.atan2, sqrt=math.sqrt, cos=math.cos, sin=math.sin)
-    exec("\n".join(lines), ns)
-    return ns["rk4"]
-
-
-def _kernel_of(p: VehicleParams):
-    """Derivative and RK4 closures with every parameter bound to a local.
-
-    The lockstep target (>= 20x real time with a 1 kHz plant) leaves ~50 us
-    per plant step for everything; attribute lookups and helper calls in the
-    four-wheel loop cost more than the arithmetic, so the hot path is written
-    out flat here. Its result is identical to tire_forces/body_accel/
-    motor_rate (tests/test_model.py checks it). The RK4 step is generated
-    from one stage template (_flat_rk4): no call, list or zip per stage.
+    This is the readable reference. The plant integrates with the compiled
+    kernel (vehicle_agent/model_kernel.py, the one fast form of this step);
+    tests/test_model.py holds the two together.
     """
-    k = _KERNELS.get(p)
-    if k is not None:
-        return k
-    fmax = p.mu * p.Fz
-    fxmax = p.eta * fmax
-    fmax2 = fmax * fmax
-    inv_rw = 1.0 / p.Rw
-    ca = p.C_alpha
-    veps = p.v_eps
-    inv_m = 1.0 / p.m
-    inv_iz = 1.0 / p.Iz
-    (x1, y1), (x2, y2), (x3, y3), (x4, y4) = p.wheel_xy
-    tmax = p.tau_max
-    inv_tm = 1.0 / p.T_m
-    rmax = p.taudot_max
-    atan2 = math.atan2
-    sqrt = math.sqrt
-    cos = math.cos
-    sin = math.sin
-
-    def wheel(ui, vi, tau):
-        a = ui if ui >= 0.0 else -ui
-        alpha = atan2(vi, a if a > veps else veps)
-        fx = tau * inv_rw
-        if fx > fxmax:
-            fx = fxmax
-        elif fx < -fxmax:
-            fx = -fxmax
-        c2 = fmax2 - fx * fx
-        cap = sqrt(c2) if c2 > 0.0 else 0.0
-        fy = -ca * alpha
-        if fy > cap:
-            fy = cap
-        elif fy < -cap:
-            fy = -cap
-        return fx, fy
-
-    def mrate(tau, tc):
-        if tc > tmax:
-            tc = tmax
-        elif tc < -tmax:
-            tc = -tmax
-        d = (tc - tau) * inv_tm
-        return rmax if d > rmax else (-rmax if d < -rmax else d)
-
-    def deriv(x, tc):
-        psi, u, v, r = x[2], x[3], x[4], x[5]
-        t1, t2, t3, t4 = x[6], x[7], x[8], x[9]
-        fx1, fy1 = wheel(u - r * y1, v + r * x1, t1)
-        fx2, fy2 = wheel(u - r * y2, v + r * x2, t2)
-        fx3, fy3 = wheel(u - r * y3, v + r * x3, t3)
-        fx4, fy4 = wheel(u - r * y4, v + r * x4, t4)
-        mz = x1 * fy1 - y1 * fx1 + x2 * fy2 - y2 * fx2 + x3 * fy3 - y3 * fx3 + x4 * fy4 - y4 * fx4
-        c, s = cos(psi), sin(psi)
-        return [
-            u * c - v * s,
-            u * s + v * c,
-            r,
-            (fx1 + fx2 + fx3 + fx4) * inv_m + v * r,
-            (fy1 + fy2 + fy3 + fy4) * inv_m - u * r,
-            mz * inv_iz,
-            mrate(t1, tc[0]),
-            mrate(t2, tc[1]),
-            mrate(t3, tc[2]),
-            mrate(t4, tc[3]),
-        ]
-
-    rk4 = _flat_rk4(fmax2=fmax2, fxmax=fxmax, inv_rw=inv_rw, ca=ca, veps=veps, inv_m=inv_m, inv_iz=inv_iz,
-                    x1=x1, y1=y1, x2=x2, y2=y2, x3=x3, y3=y3, x4=x4, y4=y4, tmax=tmax, inv_tm=inv_tm, rmax=rmax)
-
-    _KERNELS[p] = (deriv, rk4)
-    return deriv, rk4
+    x = list(x)
+    k1 = derivatives(p, x, tau_cmd)
+    k2 = derivatives(p, [xi + 0.5 * dt * ki for xi, ki in zip(x, k1)], tau_cmd)
+    k3 = derivatives(p, [xi + 0.5 * dt * ki for xi, ki in zip(x, k2)], tau_cmd)
+    k4 = derivatives(p, [xi + dt * ki for xi, ki in zip(x, k3)], tau_cmd)
+    out = [xi + dt / 6.0 * (a + 2.0 * b + 2.0 * c + d) for xi, a, b, c, d in zip(x, k1, k2, k3, k4)]
+    for i in range(6, 10):
+        out[i] = _sat(out[i], p.tau_max)
+    return out
 
 
 def sideslip(u: float, v: float) -> float:

@@ -1,11 +1,15 @@
-"""The plant's RK4 step compiled with numba: model.py's flat kernel, operation for operation.
+"""KERNEL LAYER: the plant's RK4 step in its fast form (compiled with numba when available).
 
-model._flat_rk4 generates the interpreted RK4 step from a stage template;
-this module is the same arithmetic written as compiled functions (same
-operands, same order, no fused multiply-adds), so the plant's trajectory is
-bit-for-bit the interpreted one (tests/test_model.py checks it on random
-states). Parameters travel as one float64 array, `consts(p)`, because numba
-freezes globals at compile time and the parameters are a runtime choice.
+The readable form of the model is vehicle_agent/model.py (derivatives,
+rk4_step); this module is the one place its arithmetic is written again, for
+speed, with one entry point (`rk4_inplace`). The plant (hil/plant.py) always
+steps through it, compiled or -- with DRIFT_NO_JIT=1 or without numba --
+interpreted, and both give the same bits (no fastmath, same libm calls).
+tests/test_model.py guards it against the readable form (to 1e-12; the
+kernel multiplies by 1/m where the readable form divides by m) and checks
+compiled == interpreted bit for bit. Parameters travel as one float64 array,
+`consts(p)`, because numba freezes globals at compile time and the
+parameters are a runtime choice.
 """
 from __future__ import annotations
 
@@ -24,7 +28,7 @@ N_CONSTS = 18
 
 
 def consts(p: VehicleParams) -> np.ndarray:
-    """The parameter array of the kernels, from the same expressions model._kernel_of binds."""
+    """The parameter array of the kernels (inverses precomputed: the step multiplies)."""
     fmax = p.mu * p.Fz
     (x1, y1), (x2, y2), (x3, y3), (x4, y4) = p.wheel_xy
     return np.array([fmax * fmax, p.eta * fmax, 1.0 / p.Rw, p.C_alpha, p.v_eps, 1.0 / p.m, 1.0 / p.Iz,
