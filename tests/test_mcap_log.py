@@ -156,11 +156,13 @@ def test_chunks_end_on_size_and_on_age(tmp_path):
     assert s.message_count == 1000
     assert 35 <= s.chunk_count <= 60 and s.chunk_count == w.chunk_count
 
-    # age-bounded from the write path, no background thread: messages 0.15 s apart, 0.1 s interval
-    w = McapLogWriter(tmp_path / "age.mcap", max_chunk_interval_s=0.1, background_flush=False)
+    # age-bounded from the write path, no background thread: messages 0.15 s apart on an injected clock,
+    # 0.1 s interval
+    now = [0.0]
+    w = McapLogWriter(tmp_path / "age.mcap", max_chunk_interval_s=0.1, background_flush=False, clock=lambda: now[0])
     for i in range(4):
         w.write_message(topic, m.TorqueCmd(t_ns=i, seq=i, tau=[0.0] * 4), i)
-        time.sleep(0.15)
+        now[0] += 0.15
     # every second write finds its chunk older than the interval and ends it, itself included
     assert w.chunk_count == 2
     it, got, warns = _read_all(tmp_path / "age.mcap")  # file still open: unfinished

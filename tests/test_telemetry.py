@@ -238,17 +238,35 @@ def agent():
     link.close()
 
 
+def agent_alive(gs: zenoh.Session) -> bool:
+    """The ground-station session sees the agent's liveliness token, declared after its queryables: a query
+    sent now reaches them."""
+    return wait_until(lambda: any(r.ok for r in gs.liveliness().get(keys.alive_key("car0", "agent"), timeout=1.0)), 5)
+
+
+def heard_by_agent(link: AgentLink, *streams: str) -> bool:
+    """The agent's publishers of these streams match a subscriber (its declaration has arrived)."""
+    return wait_until(lambda: all(link._pubs[s].matching_status.matching for s in streams), 5)
+
+
+@pytest.fixture
+def connected(agent):
+    """agent(), once the ground station's session sees the agent."""
+    link, gs = agent
+    assert agent_alive(gs)
+    return link, gs
+
+
 def _get(gs: zenoh.Session, key: str, payload: bytes, timeout: float = 3.0) -> list[m.CommandReply]:
     return [m.CommandReply.decode(r.ok.payload.to_bytes()) for r in gs.get(key, payload=payload, timeout=timeout)
             if r.ok is not None]
 
 
-def test_agent_link_publishes_with_stamped_seq_and_declares_liveliness(agent):
-    link, gs = agent
+def test_agent_link_publishes_with_stamped_seq_and_declares_liveliness(connected):
+    link, gs = connected
     got: list[tuple[str, bytes]] = []
     sub = gs.declare_subscriber(keys.telemetry_wildcard("car0"), lambda s: got.append((str(s.key_expr), s.payload.to_bytes())))
-    assert wait_until(lambda: any(r.ok for r in gs.liveliness().get(keys.alive_key("car0", "agent"), timeout=1.0)), 5)
-    time.sleep(0.2)  # let the subscriber declaration reach the agent
+    assert heard_by_agent(link, "state", "feedback")
     for _ in range(50):
         link.publish(EX["drift.State"])
         link.publish(EX["drift.Feedback"])
@@ -277,8 +295,7 @@ def test_agent_link_command_round_trip_and_heartbeat(agent):
         replies_seen: list[m.CommandReply] = []
         sub = gs.declare_subscriber(keys.cmd_reply_key("car0"),
                                     lambda s: replies_seen.append(m.CommandReply.decode(s.payload.to_bytes())))
-        assert wait_until(lambda: any(r.ok for r in gs.liveliness().get(keys.alive_key("car0", "agent"), timeout=1.0)), 5)
-        time.sleep(0.2)
+        assert agent_alive(gs) and heard_by_agent(link, "cmd_reply")
         (rep,) = _get(gs, keys.cmd_key("car0", "arm"), cmd("arm", seq=11).encode())
         assert rep.accepted and rep.reason == "armed" and rep.req_seq == 11
         (rep,) = _get(gs, keys.cmd_key("car0", "circle"), cmd("circle", seq=12, u=2.1).encode())
@@ -296,17 +313,14 @@ def test_agent_link_command_round_trip_and_heartbeat(agent):
         th.join(2)
 
 
-def test_agent_link_rejects_garbage_at_once_with_counter_and_nothing_else(agent):
-    link, gs = agent
-    assert wait_until(lambda: any(r.ok for r in gs.liveliness().get(keys.alive_key("car0", "agent"), timeout=1.0)), 5)
-    time.sleep(0.2)
+def test_agent_link_rejects_garbage_at_once_with_counter_and_nothing_else(connected):
+    link, gs = connected
     before = link.stats()
-    t0 = time.monotonic()
     (r1,) = _get(gs, keys.cmd_key("car0", "arm"), b"\x00\x01garbled")
     (r2,) = _get(gs, keys.cmd_key("car0", "stop"), b'{"t_ns":1,"seq":2,"verb":"self-destruct"}')
     (r3,) = _get(gs, keys.cmd_key("car0", "estop"), cmd("reset").encode())
-    elapsed = time.monotonic() - t0
-    assert elapsed < 0.4  # no wait for the (absent) loop: answered in the callback
+    # no loop runs here: a reply other than the timeout can only come from the callback itself
+    assert TIMEOUT_REASON not in (r1.reason, r2.reason, r3.reason)
     assert (r1.accepted, r2.accepted, r3.accepted) == (False, False, False)
     assert "bad command" in r1.reason and "verb" in r2.reason and "does not match" in r3.reason
     after = link.stats()
@@ -316,15 +330,11 @@ def test_agent_link_rejects_garbage_at_once_with_counter_and_nothing_else(agent)
         assert after[k] == before[k], k
 
 
-def test_agent_link_times_out_when_the_loop_does_not_answer(agent):
-    link, gs = agent
-    assert wait_until(lambda: any(r.ok for r in gs.liveliness().get(keys.alive_key("car0", "agent"), timeout=1.0)), 5)
-    time.sleep(0.2)
-    t0 = time.monotonic()
+def test_agent_link_times_out_when_the_loop_does_not_answer(connected):
+    """Over Zenoh: the timeout answer reaches the querier (the deadline itself is tested on a SimClock above)."""
+    link, gs = connected
     (rep,) = _get(gs, keys.cmd_key("car0", "figure-eight"), cmd("figure-eight").encode())
-    elapsed = time.monotonic() - t0
     assert rep.reason == TIMEOUT_REASON and not rep.accepted
-    assert 0.45 <= elapsed < 1.5
     assert link.poll_commands() == []  # timed out unpolled: never reaches the loop
     assert link.stats()["command_timeouts"] == 1
 
@@ -402,13 +412,12 @@ def test_full_buffer_drops_the_oldest_and_the_rest_leave_in_seq_order():
     assert link.stats()["published"]["state"] == 65
 
 
-def test_a_burst_is_sent_in_a_few_batches_and_close_flushes_it(agent):
-    link, gs = agent
+def test_a_burst_is_sent_in_a_few_batches_and_close_flushes_it(connected):
+    link, gs = connected
     got: list[int] = []
     sub = gs.declare_subscriber(keys.telemetry_key("car0", "torque_cmd"),
                                 lambda s: got.append(m.TorqueCmd.decode(s.payload.to_bytes()).seq))
-    assert wait_until(lambda: any(r.ok for r in gs.liveliness().get(keys.alive_key("car0", "agent"), timeout=1.0)), 5)
-    time.sleep(0.2)
+    assert heard_by_agent(link, "torque_cmd")
     before = link.stats()["batches"]
     tc = EX["drift.TorqueCmd"]
     for _ in range(300):  # one loop-side burst: one wake-up, not one per message

@@ -57,15 +57,15 @@ Threading: call ``publish``, ``poll_commands`` and ``PendingCommand.reply``
 from one thread (the control loop). Zenoh callbacks only touch the
 ``CommandDesk`` (locked) and its counters.
 
-In the loop, once per period::
+In the loop, once per period (vehicle_agent/loop.py's Agent.step does this)::
 
     for pc in link.poll_commands():
         if pc.is_heartbeat:
-            supervisor.heartbeat(pc.received_ns)      # never replied to
-        else:
-            ok, why = supervisor.command(pc.cmd.verb, pc.cmd.args)
-            pc.reply(ok, why)                          # within reply_timeout_s of arrival
-    link.publish(State(...)); link.publish(TorqueCmd(...))   # seq is stamped by the link
+            link_alive_t = now                        # never replied to
+            continue
+        ok, why = safety.accepted(verb_of(pc.cmd.verb), supervisor_state)
+        pc.reply(ok, why)                             # within reply_timeout_s of arrival
+    link.publish(m.State(...)); link.publish(m.TorqueCmd(...))   # seq is stamped by the link
 """
 from __future__ import annotations
 
@@ -80,7 +80,7 @@ import time
 from collections import deque
 from concurrent.futures import Future
 from dataclasses import dataclass, field
-from typing import Any, Callable, Optional, Union
+from typing import Any, Callable, NamedTuple, Optional, Union
 
 from protocol import keys, zenoh_rules
 from protocol import messages as m
@@ -491,13 +491,29 @@ def zenoh_config(cfg: LinkConfig):
 
 # --- the Zenoh link ---------------------------------------------------------
 
+class Outgoing(NamedTuple):
+    """A telemetry message on its way out, with the seq the link stamped."""
+
+    stream: str
+    msg: m.Message
+    seq: int
+
+
+class QueryAnswer(NamedTuple):
+    """The answer to one Zenoh command query (sent on the query, not published)."""
+
+    reply: m.CommandReply
+    query: Any
+    key: str
+
+
 class AgentLink:
     """Zenoh telemetry publisher and command server for one vehicle.
 
     Buffers (both bounded by cfg.queue_size, drop-oldest, counted):
-    ``_buf`` holds telemetry from the loop, (stream, msg, seq); only the loop
+    ``_buf`` holds telemetry from the loop (Outgoing); only the loop
     appends to it. ``_ctl`` holds what command handling sends: stamped
-    cmd_reply telemetry and query replies; the loop, the Zenoh callbacks and
+    cmd_reply telemetry (Outgoing) and query answers (QueryAnswer); the loop, the Zenoh callbacks and
     the publisher thread (timeouts) append to it under ``_ctl_lock`` so that
     cmd_reply seq order is send order. The publisher thread empties ``_ctl``
     first (a ground station is waiting on those), then ``_buf``.
@@ -510,15 +526,12 @@ class AgentLink:
         self.vid = cfg.vehicle_id
         self._clock = clock_ns
         self._stamper = _Stamper(cfg.decimation)
-        self._buf: deque[tuple[str, m.Message, int]] = deque()
-        self._ctl: deque[tuple] = deque()
+        self._buf: deque[Outgoing] = deque()
+        self._ctl: deque[Union[Outgoing, QueryAnswer]] = deque()
         self._ctl_lock = threading.Lock()
         self._cap = cfg.queue_size
         self._closed = False
-        # the doorbell: held while the publisher thread is awake; publish() releases it to wake a parked thread
-        self._bell = threading.Lock()
-        self._bell.acquire()
-        self._parked = False
+        self._wake = threading.Event()  # set by publish()/replies, cleared by the publisher thread before a batch
         self.published: dict[str, int] = {s: 0 for s in keys.TELEMETRY_STREAMS}
         self.dropped: dict[str, int] = {s: 0 for s in keys.TELEMETRY_STREAMS}
         self.send_errors = 0
@@ -576,13 +589,13 @@ class AgentLink:
             except IndexError:
                 pass
             else:
-                self.dropped[old[0]] += 1
+                self.dropped[old.stream] += 1
                 depth -= 1
-        buf.append((stream, msg, seq))
+        buf.append(Outgoing(stream, msg, seq))
         if depth >= self.queue_high_water:
             self.queue_high_water = depth + 1
-        if self._parked:
-            self._ring()
+        if not self._wake.is_set():
+            self._wake.set()
 
     def poll_commands(self) -> list[PendingCommand]:
         """Commands and heartbeats received since the last call (answer each command with reply())."""
@@ -634,7 +647,7 @@ class AgentLink:
 
             def respond(reply: m.CommandReply, _q=query, _key=key) -> None:
                 with self._ctl_lock:
-                    self._push_ctl((None, reply, None, (_q, _key)))
+                    self._push_ctl(QueryAnswer(reply, _q, _key))
                 self._ring()
 
             self.desk.on_query(verb, data, respond)
@@ -656,7 +669,7 @@ class AgentLink:
             seq = self._stamper.stamp("cmd_reply", decimate=False)
             reply = dataclasses.replace(reply, seq=seq)
             if not self._closed:
-                self._push_ctl(("cmd_reply", reply, seq, None))
+                self._push_ctl(Outgoing("cmd_reply", reply, seq))
             else:
                 self.dropped["cmd_reply"] += 1
         if respond is not None:
@@ -666,7 +679,7 @@ class AgentLink:
     def _send_rejection(self, reply: m.CommandReply, respond: Callable[[m.CommandReply], None]) -> None:
         respond(reply)
 
-    def _push_ctl(self, item: tuple) -> None:
+    def _push_ctl(self, item: "Union[Outgoing, QueryAnswer]") -> None:
         """Append to _ctl (caller holds _ctl_lock), dropping the oldest when full."""
         if len(self._ctl) >= self._cap:
             try:
@@ -674,19 +687,15 @@ class AgentLink:
             except IndexError:
                 pass
             else:
-                if old[0] is not None:
-                    self.dropped[old[0]] += 1
+                if isinstance(old, Outgoing):
+                    self.dropped[old.stream] += 1
                 else:
                     self.replies_dropped += 1  # that ground station's get() times out instead
         self._ctl.append(item)
 
     def _ring(self) -> None:
-        """Wake the publisher thread if it is parked (a no-op otherwise)."""
-        self._parked = False
-        try:
-            self._bell.release()
-        except RuntimeError:  # already rung
-            pass
+        """Wake the publisher thread (a no-op if it is awake already)."""
+        self._wake.set()
 
     # publisher thread
 
@@ -697,12 +706,9 @@ class AgentLink:
         stopping_deadline = None
         while True:
             if not buf and not ctl and not self._closed:
-                # park until rung; _parked is set before the re-check so a publish() in between rings the bell
-                self._parked = True
-                if not buf and not ctl and not self._closed:
-                    self._bell.acquire(timeout=0.05)  # the timeout keeps desk.expire() going while idle
-                self._parked = False
-                self._bell.acquire(blocking=False)  # re-arm (a ring while awake leaves it released)
+                self._wake.wait(timeout=0.05)  # the timeout keeps desk.expire() going while idle
+            # cleared before the drain: a publish() after this point sets it again, so none is missed
+            self._wake.clear()
             if buf or ctl:
                 # rung sooner than `gap` after the last batch began (a loop publishing faster than the nominal
                 # rate): let the rest gather. Measured from the batch start, not slept after each batch, so a
@@ -737,15 +743,11 @@ class AgentLink:
             self.batches += 1
         return n
 
-    def _handle(self, item: tuple) -> None:
-        if len(item) == 4:
-            stream, msg, seq, query = item
-        else:
-            (stream, msg, seq), query = item, None
-        if query is not None:
-            q, key = query
+    def _handle(self, item: "Union[Outgoing, QueryAnswer]") -> None:
+        if isinstance(item, QueryAnswer):
+            q, key = item.query, item.key
             try:
-                q.reply(key, msg.encode())
+                q.reply(key, item.reply.encode())
             except Exception as e:
                 self.reply_errors += 1
                 self.last_error = f"reply on {key}: {e}"
@@ -755,6 +757,7 @@ class AgentLink:
                 except Exception:
                     pass
             return
+        stream, msg, seq = item
         try:
             payload = encode_with_seq(msg, seq)
         except m.MessageError as e:
