@@ -53,6 +53,10 @@ def default_sender() -> str:
     return f"ground-station.{host}.{os.getpid()}"
 
 
+
+# Foxglove log level of a supervisor state (safety.State values; ground_station does not import vehicle_agent)
+_SAFETY_LEVEL = {"faulted": "error", "stopping": "warn"}
+
 class WallClock:
     """ns since the epoch that never goes backwards (wall time at start + monotonic elapsed)."""
 
@@ -178,7 +182,7 @@ class LogSink:
             if self._safety_state.get(vid) != st:
                 prev = self._safety_state.get(vid)
                 self._safety_state[vid] = st
-                level = "error" if ("fault" in st or "estop" in st) else "warn" if st == "stopping" else "info"
+                level = _SAFETY_LEVEL.get(st, "info")  # an e-stop is state "faulted" with event "estop"
                 text = f"safety {prev or '?'} -> {st}: {msg.reason}"  # type: ignore[attr-defined]
                 self._fox_log(vid, t, level, text, "safety")
                 if self.view is not None:
