@@ -21,7 +21,6 @@ through the gear ratio and the wheel's direction sign.
 from __future__ import annotations
 
 import math
-import struct
 from dataclasses import dataclass
 from typing import Optional
 
@@ -29,7 +28,6 @@ from protocol import odrive as od
 from protocol.wire import FrameError
 
 _CLOSED_LOOP = od.AxisState.CLOSED_LOOP_CONTROL
-_F32 = struct.Struct("<f")
 _TWO_PI = 2.0 * math.pi
 
 
@@ -79,7 +77,6 @@ class ODriveEmulator:
         od.wheel_to_motor_velocity(0.0, cfg.gear_ratio, cfg.direction)
         self._g, self._d = cfg.gear_ratio, cfg.direction
         self._torque_id = cfg.node_id << 5 | od.Cmd.SET_INPUT_TORQUE if 0 <= cfg.node_id <= od.NODE_ID_MAX else -1
-        self._torque_lim = od.bounds(od.DEFAULT_LIMITS).tq
         self._fb_dt, self._hb_dt, self._bus_dt = 1.0 / cfg.feedback_hz, 1.0 / cfg.heartbeat_hz, 1.0 / cfg.bus_hz
 
     # ---------------------------------------------------------------- state
@@ -113,10 +110,13 @@ class ODriveEmulator:
     def receive(self, arbitration_id: int, data: bytes, t: float) -> None:
         """Handle one frame from the bus; frames for other nodes are ignored."""
         if arbitration_id == self._torque_id and data.__class__ is bytes and len(data) == 8:
-            # the frame of every control period: od.decode_odrive's checks, without building the message
-            (tq,) = _F32.unpack_from(data)
-            lo, hi = self._torque_lim
-            if lo <= tq <= hi:  # (False for NaN and +-inf)
+            # the frame of every control period: od's codec, without building the message (a refused
+            # frame goes through decode_odrive below and is counted there)
+            try:
+                tq = od.unpack_torque(data, od.DEFAULT_LIMITS)
+            except FrameError:
+                pass
+            else:
                 self.last_rx_t = t
                 self.rx_frames += 1
                 self.input_torque = tq

@@ -43,11 +43,11 @@ import struct
 from dataclasses import dataclass
 from enum import IntEnum, IntFlag
 from functools import lru_cache
-from typing import ClassVar
+from typing import ClassVar, NamedTuple
 
 import numpy as np
 
-from .wire import FrameError, check_dlc, is_int, pack_f32, unpack_f32
+from .wire import FrameError, check_dlc, check_finite, is_int, pack_f32
 
 __all__ = [
     "Cmd",
@@ -269,32 +269,34 @@ def _f32_ceil(limit: float) -> float:
     return float(f)
 
 
-def _range(name: str, value: float, lo: float, hi: float) -> None:
-    """value (already float32-rounded) within [lo, hi] widened to float32."""
-    lo32, hi32 = -_f32_ceil(-lo), _f32_ceil(hi)
-    if not lo32 <= value <= hi32:
-        raise FrameError(f"{name}={value!r} outside [{lo:g}, {hi:g}]", "range")
+class Range(NamedTuple):
+    """One field's bounds: (lo, hi) widened to float32 (the precision on the wire, see _f32_ceil) and the
+    bounds as given, which the error message names."""
+
+    lo: float
+    hi: float
+    given_lo: float
+    given_hi: float
+
+    def error(self, name: str, value: float) -> FrameError:
+        return FrameError(f"{name}={value!r} outside [{self.given_lo:g}, {self.given_hi:g}]", "range")
 
 
 class _Bounds:
-    """A Limits' bounds exactly as _range widens them, computed once per Limits object.
+    """A Limits' field ranges, computed once per Limits object: ``.tq``, ``.est``, ``.vel``, ``.volt``,
+    ``.cur`` and the unbounded ``.pos`` (a position only has to be finite)."""
 
-    The fast paths below compare with these and hand anything outside, or
-    anything odd, to the checked code, which raises the precise FrameError.
-    """
-
-    __slots__ = ("limits", "tq", "est", "vel", "volt", "cur")
+    __slots__ = ("limits", "tq", "est", "vel", "volt", "cur", "pos")
 
     def __init__(self, limits: "Limits"):
-        def b(lo: float, hi: float) -> tuple[float, float]:
-            return -_f32_ceil(-lo), _f32_ceil(hi)
+        def b(lo: float, hi: float) -> Range:
+            return Range(-_f32_ceil(-lo), _f32_ceil(hi), lo, hi)
 
         self.limits = limits
-        self.tq = b(-limits.torque_abs_max, limits.torque_abs_max)
-        self.est = b(-limits.torque_estimate_abs_max, limits.torque_estimate_abs_max)
-        self.vel = b(-limits.vel_abs_max, limits.vel_abs_max)
-        self.volt = b(0.0, limits.bus_voltage_max)
-        self.cur = b(-limits.bus_current_abs_max, limits.bus_current_abs_max)
+        t, e, v = limits.torque_abs_max, limits.torque_estimate_abs_max, limits.vel_abs_max
+        self.tq, self.est, self.vel = b(-t, t), b(-e, e), b(-v, v)
+        self.volt, self.cur = b(0.0, limits.bus_voltage_max), b(-limits.bus_current_abs_max, limits.bus_current_abs_max)
+        self.pos = Range(-math.inf, math.inf, -math.inf, math.inf)
 
 
 _BOUNDS: dict[int, _Bounds] = {}
@@ -314,22 +316,114 @@ _F32 = struct.Struct("<f")
 _ZERO4 = bytes(4)
 
 
-def _wire2(a, b):
-    """(8 bytes, a32, b32) for two finite floats that fit float32, else None (take the checked path)."""
+# --- the codec of the float frames: one implementation each, used by the message classes, the frame
+# builders and the receivers' hot paths alike. The first branch of each is the common case (finite
+# floats within the limits) in as few operations as possible; anything else takes the checked branch,
+# which raises the FrameError that says why (the first bad field, in field order).
+
+def pack_pair(na: str, nb: str, a, b, ba: Range, bb: Range) -> bytes:
+    """Two float32 fields (8 bytes), each finite, representable and within its (lo, hi) after rounding."""
     if a.__class__ is float and b.__class__ is float and a - a == 0.0 and b - b == 0.0:
         try:
             data = _F32x2.pack(a, b)
         except (OverflowError, struct.error):
-            return None
-        a32, b32 = _F32x2.unpack(data)
-        return data, a32, b32
-    return None
+            data = None
+        if data is not None:
+            a32, b32 = _F32x2.unpack(data)
+            if ba[0] <= a32 <= ba[1] and bb[0] <= b32 <= bb[1]:
+                return data
+    da, db = pack_f32(na, a), pack_f32(nb, b)
+    (a32,), (b32,) = _F32.unpack(da), _F32.unpack(db)
+    if not ba[0] <= a32 <= ba[1]:
+        raise ba.error(na, a32)
+    if not bb[0] <= b32 <= bb[1]:
+        raise bb.error(nb, b32)
+    return da + db
 
 
-def _wire(name: str, value: float) -> tuple[bytes, float]:
-    """(float32 bytes, the float32 value a receiver will see)."""
-    data = pack_f32(name, value)
-    return data, unpack_f32(name, data, 0)
+def unpack_pair(na: str, nb: str, data: bytes, ba: Range, bb: Range) -> tuple[float, float]:
+    """The two float32 fields of an 8-byte payload, finite and within their bounds (FrameError otherwise)."""
+    a, b = _F32x2.unpack(data)
+    if ba[0] <= a <= ba[1] and bb[0] <= b <= bb[1] and a - a == 0.0 and b - b == 0.0:
+        return a, b
+    check_finite(na, a)
+    check_finite(nb, b)
+    if not ba[0] <= a <= ba[1]:
+        raise ba.error(na, a)
+    raise bb.error(nb, b)
+
+
+def pack_torque(t, limits: "Limits") -> bytes:
+    """Set_Input_Torque's payload: float32 torque in bytes 0-3, bytes 4-7 zero."""
+    r = _bounds(limits).tq
+    lo, hi = r[0], r[1]
+    if t.__class__ is float and t - t == 0.0:
+        try:
+            data = _F32.pack(t)
+        except (OverflowError, struct.error):
+            data = None
+        if data is not None and lo <= _F32.unpack(data)[0] <= hi:
+            return data + _ZERO4
+    data = pack_f32("torque_nm", t)
+    (t32,) = _F32.unpack(data)
+    if not lo <= t32 <= hi:
+        raise r.error("torque_nm", t32)
+    return data + _ZERO4
+
+
+def unpack_torque(data: bytes, limits: "Limits") -> float:
+    """Set_Input_Torque's torque (DLC 4 or 8), finite and within the limits."""
+    (t,) = _F32.unpack_from(data)
+    r = _bounds(limits).tq
+    if r[0] <= t <= r[1]:  # (False for NaN and +-inf)
+        return t
+    check_finite("torque_nm", t)
+    raise r.error("torque_nm", t)
+
+
+def pack_encoder_estimates(pos_rev, vel_rev_s, limits: "Limits") -> bytes:
+    bd = _bounds(limits)
+    return pack_pair("pos_rev", "vel_rev_s", pos_rev, vel_rev_s, bd.pos, bd.vel)
+
+
+def unpack_encoder_estimates(data: bytes, limits: "Limits") -> tuple[float, float]:
+    bd = _bounds(limits)
+    return unpack_pair("pos_rev", "vel_rev_s", data, bd.pos, bd.vel)
+
+
+def pack_torques(target_nm, estimate_nm, limits: "Limits") -> bytes:
+    bd = _bounds(limits)
+    return pack_pair("target_nm", "estimate_nm", target_nm, estimate_nm, bd.tq, bd.est)
+
+
+def unpack_torques(data: bytes, limits: "Limits") -> tuple[float, float]:
+    bd = _bounds(limits)
+    return unpack_pair("target_nm", "estimate_nm", data, bd.tq, bd.est)
+
+
+def pack_bus_voltage_current(voltage_v, current_a, limits: "Limits") -> bytes:
+    bd = _bounds(limits)
+    return pack_pair("voltage_v", "current_a", voltage_v, current_a, bd.volt, bd.cur)
+
+
+def unpack_bus_voltage_current(data: bytes, limits: "Limits") -> tuple[float, float]:
+    bd = _bounds(limits)
+    return unpack_pair("voltage_v", "current_a", data, bd.volt, bd.cur)
+
+
+def pack_heartbeat(axis_error, axis_state, procedure_result, trajectory_done) -> bytes:
+    """Heartbeat payload: u32 error, u8 state, u8 procedure result, u8 flags, one reserved zero byte."""
+    e, st, res = axis_error, axis_state, procedure_result
+    if not (e.__class__ is int and st.__class__ is int and res.__class__ is int
+            and 0 <= e <= 0xFFFFFFFF and 0 <= st <= 0xFF and 0 <= res <= 0xFF):
+        e, st, res = (_uint("axis_error", e, 32), _uint("axis_state", st, 8),
+                      _uint("procedure_result", res, 8))
+    return _HB8.pack(e, st, res, 1 if trajectory_done else 0, 0)
+
+
+def unpack_heartbeat(data: bytes) -> tuple[int, int, int, bool]:
+    err, state, result, flags = _HB.unpack_from(data)
+    return err, state, result, bool(flags & 1)
 
 
 def _uint(name: str, value: int, bits: int) -> int:
@@ -390,21 +484,11 @@ class Heartbeat(OdriveMessage):
     ACCEPT_DLC = (8,)
 
     def payload(self, limits=DEFAULT_LIMITS):
-        e, st, res = self.axis_error, self.axis_state, self.procedure_result
-        if (e.__class__ is int and st.__class__ is int and res.__class__ is int
-                and 0 <= e <= 0xFFFFFFFF and 0 <= st <= 0xFF and 0 <= res <= 0xFF):
-            return _HB8.pack(e, st, res, 1 if self.trajectory_done else 0, 0)
-        return _HB.pack(
-            _uint("axis_error", self.axis_error, 32),
-            _uint("axis_state", self.axis_state, 8),
-            _uint("procedure_result", self.procedure_result, 8),
-            1 if self.trajectory_done else 0,
-        ) + b"\x00"
+        return pack_heartbeat(self.axis_error, self.axis_state, self.procedure_result, self.trajectory_done)
 
     @classmethod
     def from_payload(cls, node_id, data, limits=DEFAULT_LIMITS):
-        err, state, result, flags = _HB.unpack_from(data)
-        return cls(node_id, err, state, result, bool(flags & 1))
+        return cls(node_id, *unpack_heartbeat(data))
 
     @property
     def state(self) -> AxisState | None:
@@ -480,26 +564,12 @@ class GetEncoderEstimates(OdriveMessage):
     DLC = 8
     ACCEPT_DLC = (8,)
 
-    @staticmethod
-    def _check(vel: float, limits: Limits) -> None:
-        _range("vel_rev_s", vel, -limits.vel_abs_max, limits.vel_abs_max)
-
     def payload(self, limits=DEFAULT_LIMITS):
-        w = _wire2(self.pos_rev, self.vel_rev_s)
-        if w is not None:
-            lo, hi = _bounds(limits).vel
-            if lo <= w[2] <= hi:
-                return w[0]
-        p, _ = _wire("pos_rev", self.pos_rev)
-        v, vel = _wire("vel_rev_s", self.vel_rev_s)
-        self._check(vel, limits)
-        return p + v
+        return pack_encoder_estimates(self.pos_rev, self.vel_rev_s, limits)
 
     @classmethod
     def from_payload(cls, node_id, data, limits=DEFAULT_LIMITS):
-        msg = cls(node_id, unpack_f32("pos_rev", data, 0), unpack_f32("vel_rev_s", data, 4))
-        cls._check(msg.vel_rev_s, limits)
-        return msg
+        return cls(node_id, *unpack_encoder_estimates(data, limits))
 
 
 @dataclass(frozen=True)
@@ -534,30 +604,12 @@ class SetInputTorque(OdriveMessage):
     DLC = 8
     ACCEPT_DLC = (4, 8)
 
-    @staticmethod
-    def _check(torque: float, limits: Limits) -> None:
-        _range("torque_nm", torque, -limits.torque_abs_max, limits.torque_abs_max)
-
     def payload(self, limits=DEFAULT_LIMITS):
-        t = self.torque_nm
-        if t.__class__ is float and t - t == 0.0:
-            try:
-                data = _F32.pack(t)
-            except (OverflowError, struct.error):
-                pass
-            else:
-                lo, hi = _bounds(limits).tq
-                if lo <= _F32.unpack(data)[0] <= hi:
-                    return data + _ZERO4
-        data, t = _wire("torque_nm", self.torque_nm)
-        self._check(t, limits)
-        return data + bytes(4)
+        return pack_torque(self.torque_nm, limits)
 
     @classmethod
     def from_payload(cls, node_id, data, limits=DEFAULT_LIMITS):
-        t = unpack_f32("torque_nm", data, 0)
-        cls._check(t, limits)
-        return cls(node_id, t)
+        return cls(node_id, unpack_torque(data, limits))
 
 
 @dataclass(frozen=True)
@@ -571,27 +623,12 @@ class GetBusVoltageCurrent(OdriveMessage):
     DLC = 8
     ACCEPT_DLC = (8,)
 
-    @staticmethod
-    def _check(v: float, i: float, limits: Limits) -> None:
-        _range("voltage_v", v, 0.0, limits.bus_voltage_max)
-        _range("current_a", i, -limits.bus_current_abs_max, limits.bus_current_abs_max)
-
     def payload(self, limits=DEFAULT_LIMITS):
-        w = _wire2(self.voltage_v, self.current_a)
-        if w is not None:
-            b = _bounds(limits)
-            if b.volt[0] <= w[1] <= b.volt[1] and b.cur[0] <= w[2] <= b.cur[1]:
-                return w[0]
-        dv, v = _wire("voltage_v", self.voltage_v)
-        di, i = _wire("current_a", self.current_a)
-        self._check(v, i, limits)
-        return dv + di
+        return pack_bus_voltage_current(self.voltage_v, self.current_a, limits)
 
     @classmethod
     def from_payload(cls, node_id, data, limits=DEFAULT_LIMITS):
-        v, i = unpack_f32("voltage_v", data, 0), unpack_f32("current_a", data, 4)
-        cls._check(v, i, limits)
-        return cls(node_id, v, i)
+        return cls(node_id, *unpack_bus_voltage_current(data, limits))
 
 
 @dataclass(frozen=True)
@@ -623,27 +660,12 @@ class GetTorques(OdriveMessage):
     DLC = 8
     ACCEPT_DLC = (8,)
 
-    @staticmethod
-    def _check(target: float, estimate: float, limits: Limits) -> None:
-        _range("target_nm", target, -limits.torque_abs_max, limits.torque_abs_max)
-        _range("estimate_nm", estimate, -limits.torque_estimate_abs_max, limits.torque_estimate_abs_max)
-
     def payload(self, limits=DEFAULT_LIMITS):
-        w = _wire2(self.target_nm, self.estimate_nm)
-        if w is not None:
-            b = _bounds(limits)
-            if b.tq[0] <= w[1] <= b.tq[1] and b.est[0] <= w[2] <= b.est[1]:
-                return w[0]
-        dt, t = _wire("target_nm", self.target_nm)
-        de, e = _wire("estimate_nm", self.estimate_nm)
-        self._check(t, e, limits)
-        return dt + de
+        return pack_torques(self.target_nm, self.estimate_nm, limits)
 
     @classmethod
     def from_payload(cls, node_id, data, limits=DEFAULT_LIMITS):
-        t, e = unpack_f32("target_nm", data, 0), unpack_f32("estimate_nm", data, 4)
-        cls._check(t, e, limits)
-        return cls(node_id, t, e)
+        return cls(node_id, *unpack_torques(data, limits))
 
 
 MESSAGE_TYPES: dict[int, type[OdriveMessage]] = {
@@ -663,100 +685,27 @@ MESSAGE_TYPES: dict[int, type[OdriveMessage]] = {
 }
 
 
-def _fast_heartbeat(node_id, data, limits):
-    err, state, result, flags = _HB.unpack_from(data)
-    return Heartbeat(node_id, err, state, result, bool(flags & 1))
-
-
-def _fast_encoder_estimates(node_id, data, limits):
-    pos, vel = _F32x2.unpack(data)
-    if pos - pos == 0.0 and vel - vel == 0.0:
-        lo, hi = _bounds(limits).vel
-        if lo <= vel <= hi:
-            return GetEncoderEstimates(node_id, pos, vel)
-    return None
-
-
-def _fast_torques(node_id, data, limits):
-    t, e = _F32x2.unpack(data)
-    if t - t == 0.0 and e - e == 0.0:
-        b = _bounds(limits)
-        if b.tq[0] <= t <= b.tq[1] and b.est[0] <= e <= b.est[1]:
-            return GetTorques(node_id, t, e)
-    return None
-
-
-def _fast_input_torque(node_id, data, limits):
-    (t,) = _F32.unpack_from(data)
-    if t - t == 0.0:
-        lo, hi = _bounds(limits).tq
-        if lo <= t <= hi:
-            return SetInputTorque(node_id, t)
-    return None
-
-
-def _fast_bus(node_id, data, limits):
-    v, i = _F32x2.unpack(data)
-    if v - v == 0.0 and i - i == 0.0:
-        b = _bounds(limits)
-        if b.volt[0] <= v <= b.volt[1] and b.cur[0] <= i <= b.cur[1]:
-            return GetBusVoltageCurrent(node_id, v, i)
-    return None
-
-
-# cmd -> (decoder of a well-formed frame or None, the DLCs it takes); the cyclic traffic of a run
-_FAST_DECODE = {
-    Cmd.HEARTBEAT: (_fast_heartbeat, (8,)),
-    Cmd.GET_ENCODER_ESTIMATES: (_fast_encoder_estimates, (8,)),
-    Cmd.GET_TORQUES: (_fast_torques, (8,)),
-    Cmd.SET_INPUT_TORQUE: (_fast_input_torque, (4, 8)),
-    Cmd.GET_BUS_VOLTAGE_CURRENT: (_fast_bus, (8,)),
-}
-
-
 def bounds(limits: Limits = DEFAULT_LIMITS) -> _Bounds:
-    """A Limits' bounds as the checked code widens them to float32 (cached): ``.tq``, ``.est``,
-    ``.vel``, ``.volt``, ``.cur`` are (lo, hi) pairs. For receivers with their own fast path."""
+    """A Limits' field ranges as the codecs compare them (cached): ``.tq``, ``.est``, ``.vel``, ``.volt``,
+    ``.cur`` are Range(lo, hi, ...) pairs widened to float32."""
     return _bounds(limits)
 
 
 # --- frame builders for the cyclic traffic -------------------------------------
 #
-# ``X_frame(node, ...)`` == ``X(node, ...).encode(limits)``, byte for byte and
-# error for error, without building the frozen message (a few microseconds a
-# frame at thousands of frames per second). Anything the quick test does not
-# accept is handed to the message's own encode, which raises the precise
-# FrameError.
-
-
-def _quick_id(node_id, cmd: int):
-    if node_id.__class__ is int and 0 <= node_id <= NODE_ID_MAX and node_id not in RESERVED_NODE_IDS:
-        return node_id << 5 | cmd
-    return None
-
+# ``X_frame(node, ...)`` == ``X(node, ...).encode(limits)``: the same codec, without building the
+# frozen message (the emulators and the driver send thousands of these a second).
 
 def encoder_estimates_frame(node_id: int, pos_rev: float, vel_rev_s: float,
                             limits: Limits = DEFAULT_LIMITS) -> tuple[int, bytes]:
-    aid = _quick_id(node_id, 0x09)
-    if aid is not None:
-        w = _wire2(pos_rev, vel_rev_s)
-        if w is not None:
-            lo, hi = _bounds(limits).vel
-            if lo <= w[2] <= hi:
-                return aid, w[0]
-    return GetEncoderEstimates(node_id, pos_rev, vel_rev_s).encode(limits)
+    data = pack_encoder_estimates(pos_rev, vel_rev_s, limits)
+    return arbitration_id(node_id, Cmd.GET_ENCODER_ESTIMATES), data
 
 
 def torques_frame(node_id: int, target_nm: float, estimate_nm: float,
                   limits: Limits = DEFAULT_LIMITS) -> tuple[int, bytes]:
-    aid = _quick_id(node_id, 0x1C)
-    if aid is not None:
-        w = _wire2(target_nm, estimate_nm)
-        if w is not None:
-            b = _bounds(limits)
-            if b.tq[0] <= w[1] <= b.tq[1] and b.est[0] <= w[2] <= b.est[1]:
-                return aid, w[0]
-    return GetTorques(node_id, target_nm, estimate_nm).encode(limits)
+    data = pack_torques(target_nm, estimate_nm, limits)
+    return arbitration_id(node_id, Cmd.GET_TORQUES), data
 
 
 def feedback_frames(node_id: int, pos_rev: float, vel_rev_s: float, target_nm: float, estimate_nm: float,
@@ -768,51 +717,29 @@ def feedback_frames(node_id: int, pos_rev: float, vel_rev_s: float, target_nm: f
 
 def bus_voltage_current_frame(node_id: int, voltage_v: float, current_a: float,
                               limits: Limits = DEFAULT_LIMITS) -> tuple[int, bytes]:
-    aid = _quick_id(node_id, 0x17)
-    if aid is not None:
-        w = _wire2(voltage_v, current_a)
-        if w is not None:
-            b = _bounds(limits)
-            if b.volt[0] <= w[1] <= b.volt[1] and b.cur[0] <= w[2] <= b.cur[1]:
-                return aid, w[0]
-    return GetBusVoltageCurrent(node_id, voltage_v, current_a).encode(limits)
+    data = pack_bus_voltage_current(voltage_v, current_a, limits)
+    return arbitration_id(node_id, Cmd.GET_BUS_VOLTAGE_CURRENT), data
 
 
 def heartbeat_frame(node_id: int, axis_error: int, axis_state: int, procedure_result: int = 0,
                     trajectory_done: bool = False) -> tuple[int, bytes]:
-    aid = _quick_id(node_id, 0x01)
-    if (aid is not None and axis_error.__class__ is int and axis_state.__class__ is int
-            and procedure_result.__class__ is int and 0 <= axis_error <= 0xFFFFFFFF and 0 <= axis_state <= 0xFF
-            and 0 <= procedure_result <= 0xFF):
-        return aid, _HB8.pack(axis_error, axis_state, procedure_result, 1 if trajectory_done else 0, 0)
-    return Heartbeat(node_id, axis_error, axis_state, procedure_result, trajectory_done).encode()
+    data = pack_heartbeat(axis_error, axis_state, procedure_result, trajectory_done)
+    return arbitration_id(node_id, Cmd.HEARTBEAT), data
 
 
 def input_torque_frame(node_id: int, torque_nm: float, limits: Limits = DEFAULT_LIMITS) -> tuple[int, bytes]:
-    aid = _quick_id(node_id, 0x0E)
-    if aid is not None and torque_nm.__class__ is float and torque_nm - torque_nm == 0.0:
-        try:
-            data = _F32.pack(torque_nm)
-        except (OverflowError, struct.error):
-            pass
-        else:
-            lo, hi = _bounds(limits).tq
-            if lo <= _F32.unpack(data)[0] <= hi:
-                return aid, data + _ZERO4
-    return SetInputTorque(node_id, torque_nm).encode(limits)
+    data = pack_torque(torque_nm, limits)
+    return arbitration_id(node_id, Cmd.SET_INPUT_TORQUE), data
 
 
 def decode_odrive(arbitration_id: int, data: bytes, node_ids=DEFAULT_NODE_IDS, limits: Limits = DEFAULT_LIMITS) -> OdriveMessage:
     """Decode one CANSimple frame addressed to/from a configured node."""
-    # Fast path: a well-formed frame of the cyclic set. Anything it does not
-    # accept (wrong DLC, NaN, out of range, unknown node or cmd) goes through
-    # the checked code below, which raises the FrameError saying why.
-    if arbitration_id.__class__ is int and data.__class__ in (bytes, bytearray):
-        fast = _FAST_DECODE.get(arbitration_id & 0x1F)
-        if fast is not None and len(data) in fast[1] and (arbitration_id >> 5) in node_ids:
-            m = fast[0](arbitration_id >> 5, data, limits)
-            if m is not None:
-                return m
+    # The common case first (a configured node, a known cmd, an accepted DLC); from_payload then
+    # raises the FrameError of a bad value itself. Anything else gets its precise error below.
+    if arbitration_id.__class__ is int and data.__class__ is bytes and arbitration_id <= 0x7FF:
+        cls = MESSAGE_TYPES.get(arbitration_id & 0x1F)
+        if cls is not None and (arbitration_id >> 5) in node_ids and len(data) in cls.ACCEPT_DLC:
+            return cls.from_payload(arbitration_id >> 5, data, limits)
     node_id, cmd = split_id(arbitration_id)
     if node_id not in node_ids:
         raise FrameError(f"id 0x{arbitration_id:03X}: node {node_id} not configured (nodes {tuple(node_ids)})", "unknown_id")

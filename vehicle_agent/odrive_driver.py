@@ -2,16 +2,14 @@
 from __future__ import annotations
 
 import math
-import struct
 from typing import Optional, Sequence
 
 from protocol import odrive as od
+from protocol.wire import FrameError
 
 from .motor_driver import AxisStatus, Frame, MotorDriver
 
 
-_F32x2 = struct.Struct("<ff")
-_HB = struct.Struct("<IBBB")
 _HEARTBEAT, _ENCODER, _TORQUES = int(od.Cmd.HEARTBEAT), int(od.Cmd.GET_ENCODER_ESTIMATES), int(od.Cmd.GET_TORQUES)
 _CLOSED_LOOP = od.AxisState.CLOSED_LOOP_CONTROL
 _TWO_PI = 2.0 * math.pi
@@ -35,7 +33,6 @@ class ODriveDriver(MotorDriver):
         self.limits = od.Limits.for_wheel_torque(wheel_tau_max, gear_ratio, margin=1.05)
         self._wheel_of = {n: i for i, n in enumerate(self.node_ids)}
         self.status = [AxisStatus() for _ in range(4)]
-        self._bounds = od.bounds(self.limits)
         # arbitration id -> (cmd, wheel, gear ratio, direction) of the frames handle() reads without
         # building a message; a wheel whose drive train fails od's check stays on the checked path
         self._rx: dict[int, tuple[int, int, float, float]] = {}
@@ -91,34 +88,31 @@ class ODriveDriver(MotorDriver):
     def handle(self, arbitration_id: int, data: bytes, t: float) -> Optional[str]:
         fast = self._rx.get(arbitration_id)
         if fast is not None and data.__class__ is bytes and len(data) == 8:
-            # The cyclic feedback: od.decode_odrive's checks (finite, within the limits) on the raw
-            # values, the same conversions as below; anything else takes the checked path.
+            # The cyclic feedback through od's codec functions, without building a message; a frame
+            # the codec refuses goes to decode_odrive below, which raises (and so counts) its error.
             cmd, i, g, d = fast
-            if cmd == _ENCODER:
-                pos, vel = _F32x2.unpack(data)
-                lo, hi = self._bounds.vel
-                if pos - pos == 0.0 and lo <= vel <= hi:
+            try:
+                if cmd == _ENCODER:
+                    _, vel = od.unpack_encoder_estimates(data, self.limits)
                     s = self.status[i]
                     s.fb_t = t
                     s.omega = vel * _TWO_PI / g * d  # od.motor_to_wheel_velocity
-                    return None
-            elif cmd == _TORQUES:
-                tgt, est = _F32x2.unpack(data)
-                b = self._bounds
-                if b.tq[0] <= tgt <= b.tq[1] and b.est[0] <= est <= b.est[1]:
+                elif cmd == _TORQUES:
+                    tgt, est = od.unpack_torques(data, self.limits)
                     s = self.status[i]
                     s.tau_t = t
                     s.tau_meas = est * g * d  # od.motor_to_wheel_torque
                     s.tau_target = tgt * g * d
-                    return None
-            else:
-                err, state, _, _ = _HB.unpack_from(data)
-                s = self.status[i]
-                s.hb_t = t
-                s.axis_state = state
-                s.axis_error = err
-                s.closed_loop = state == _CLOSED_LOOP
+                else:
+                    err, state, _, _ = od.unpack_heartbeat(data)
+                    s = self.status[i]
+                    s.hb_t = t
+                    s.axis_state = state
+                    s.axis_error = err
+                    s.closed_loop = state == _CLOSED_LOOP
                 return None
+            except FrameError:
+                pass
         m = od.decode_odrive(arbitration_id, data, self.node_ids, self.limits)
         i = self._wheel_of[m.node_id]
         s = self.status[i]
