@@ -42,7 +42,7 @@ import math
 import struct
 from dataclasses import dataclass
 from enum import IntEnum, IntFlag
-from functools import lru_cache
+from functools import cached_property, lru_cache
 from typing import ClassVar, NamedTuple
 
 import numpy as np
@@ -217,6 +217,11 @@ class Limits:
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"Limits.{name} must be a finite positive number, got {v!r}")
 
+    @cached_property
+    def bounds(self) -> "_Bounds":
+        """The field ranges the codecs compare with (computed once: a frozen Limits never changes)."""
+        return _Bounds(self)
+
     @classmethod
     def for_wheel_torque(cls, tau_max_wheel: float, gear_ratio: float, margin: float = 1.0, **kw) -> "Limits":
         """Bounds for a car whose wheel torque limit is ``tau_max_wheel`` (N m)."""
@@ -229,7 +234,7 @@ DEFAULT_LIMITS = Limits()
 
 def arbitration_id(node_id: int, cmd: int) -> int:
     if node_id.__class__ is int and 0 <= node_id <= NODE_ID_MAX and node_id not in RESERVED_NODE_IDS:
-        return node_id << 5 | int(cmd)
+        return node_id << 5 | cmd  # (an int: int | IntEnum is int.__or__)
     if not (is_int(node_id) and 0 <= node_id <= NODE_ID_MAX):
         raise FrameError(f"node_id {node_id!r} not in 0..{NODE_ID_MAX}", "unknown_id")
     if node_id in RESERVED_NODE_IDS:
@@ -299,18 +304,6 @@ class _Bounds:
         self.pos = Range(-math.inf, math.inf, -math.inf, math.inf)
 
 
-_BOUNDS: dict[int, _Bounds] = {}
-
-
-def _bounds(limits: "Limits") -> _Bounds:
-    b = _BOUNDS.get(id(limits))
-    if b is None or b.limits is not limits:  # (the entry keeps its Limits alive, so ids are not reused)
-        if len(_BOUNDS) > 64:
-            _BOUNDS.clear()
-        b = _BOUNDS[id(limits)] = _Bounds(limits)
-    return b
-
-
 _F32x2 = struct.Struct("<ff")
 _F32 = struct.Struct("<f")
 _ZERO4 = bytes(4)
@@ -355,7 +348,7 @@ def unpack_pair(na: str, nb: str, data: bytes, ba: Range, bb: Range) -> tuple[fl
 
 def pack_torque(t, limits: "Limits") -> bytes:
     """Set_Input_Torque's payload: float32 torque in bytes 0-3, bytes 4-7 zero."""
-    r = _bounds(limits).tq
+    r = limits.bounds.tq
     lo, hi = r[0], r[1]
     if t.__class__ is float and t - t == 0.0:
         try:
@@ -374,7 +367,7 @@ def pack_torque(t, limits: "Limits") -> bytes:
 def unpack_torque(data: bytes, limits: "Limits") -> float:
     """Set_Input_Torque's torque (DLC 4 or 8), finite and within the limits."""
     (t,) = _F32.unpack_from(data)
-    r = _bounds(limits).tq
+    r = limits.bounds.tq
     if r[0] <= t <= r[1]:  # (False for NaN and +-inf)
         return t
     check_finite("torque_nm", t)
@@ -382,32 +375,32 @@ def unpack_torque(data: bytes, limits: "Limits") -> float:
 
 
 def pack_encoder_estimates(pos_rev, vel_rev_s, limits: "Limits") -> bytes:
-    bd = _bounds(limits)
+    bd = limits.bounds
     return pack_pair("pos_rev", "vel_rev_s", pos_rev, vel_rev_s, bd.pos, bd.vel)
 
 
 def unpack_encoder_estimates(data: bytes, limits: "Limits") -> tuple[float, float]:
-    bd = _bounds(limits)
+    bd = limits.bounds
     return unpack_pair("pos_rev", "vel_rev_s", data, bd.pos, bd.vel)
 
 
 def pack_torques(target_nm, estimate_nm, limits: "Limits") -> bytes:
-    bd = _bounds(limits)
+    bd = limits.bounds
     return pack_pair("target_nm", "estimate_nm", target_nm, estimate_nm, bd.tq, bd.est)
 
 
 def unpack_torques(data: bytes, limits: "Limits") -> tuple[float, float]:
-    bd = _bounds(limits)
+    bd = limits.bounds
     return unpack_pair("target_nm", "estimate_nm", data, bd.tq, bd.est)
 
 
 def pack_bus_voltage_current(voltage_v, current_a, limits: "Limits") -> bytes:
-    bd = _bounds(limits)
+    bd = limits.bounds
     return pack_pair("voltage_v", "current_a", voltage_v, current_a, bd.volt, bd.cur)
 
 
 def unpack_bus_voltage_current(data: bytes, limits: "Limits") -> tuple[float, float]:
-    bd = _bounds(limits)
+    bd = limits.bounds
     return unpack_pair("voltage_v", "current_a", data, bd.volt, bd.cur)
 
 
@@ -688,7 +681,7 @@ MESSAGE_TYPES: dict[int, type[OdriveMessage]] = {
 def bounds(limits: Limits = DEFAULT_LIMITS) -> _Bounds:
     """A Limits' field ranges as the codecs compare them (cached): ``.tq``, ``.est``, ``.vel``, ``.volt``,
     ``.cur`` are Range(lo, hi, ...) pairs widened to float32."""
-    return _bounds(limits)
+    return limits.bounds
 
 
 # --- frame builders for the cyclic traffic -------------------------------------
@@ -696,16 +689,21 @@ def bounds(limits: Limits = DEFAULT_LIMITS) -> _Bounds:
 # ``X_frame(node, ...)`` == ``X(node, ...).encode(limits)``: the same codec, without building the
 # frozen message (the emulators and the driver send thousands of these a second).
 
+_ID_ENCODER, _ID_TORQUES, _ID_BUS, _ID_HEARTBEAT, _ID_INPUT_TORQUE = (
+    int(Cmd.GET_ENCODER_ESTIMATES), int(Cmd.GET_TORQUES), int(Cmd.GET_BUS_VOLTAGE_CURRENT), int(Cmd.HEARTBEAT),
+    int(Cmd.SET_INPUT_TORQUE))
+
+
 def encoder_estimates_frame(node_id: int, pos_rev: float, vel_rev_s: float,
                             limits: Limits = DEFAULT_LIMITS) -> tuple[int, bytes]:
     data = pack_encoder_estimates(pos_rev, vel_rev_s, limits)
-    return arbitration_id(node_id, Cmd.GET_ENCODER_ESTIMATES), data
+    return arbitration_id(node_id, _ID_ENCODER), data
 
 
 def torques_frame(node_id: int, target_nm: float, estimate_nm: float,
                   limits: Limits = DEFAULT_LIMITS) -> tuple[int, bytes]:
     data = pack_torques(target_nm, estimate_nm, limits)
-    return arbitration_id(node_id, Cmd.GET_TORQUES), data
+    return arbitration_id(node_id, _ID_TORQUES), data
 
 
 def feedback_frames(node_id: int, pos_rev: float, vel_rev_s: float, target_nm: float, estimate_nm: float,
@@ -718,18 +716,18 @@ def feedback_frames(node_id: int, pos_rev: float, vel_rev_s: float, target_nm: f
 def bus_voltage_current_frame(node_id: int, voltage_v: float, current_a: float,
                               limits: Limits = DEFAULT_LIMITS) -> tuple[int, bytes]:
     data = pack_bus_voltage_current(voltage_v, current_a, limits)
-    return arbitration_id(node_id, Cmd.GET_BUS_VOLTAGE_CURRENT), data
+    return arbitration_id(node_id, _ID_BUS), data
 
 
 def heartbeat_frame(node_id: int, axis_error: int, axis_state: int, procedure_result: int = 0,
                     trajectory_done: bool = False) -> tuple[int, bytes]:
     data = pack_heartbeat(axis_error, axis_state, procedure_result, trajectory_done)
-    return arbitration_id(node_id, Cmd.HEARTBEAT), data
+    return arbitration_id(node_id, _ID_HEARTBEAT), data
 
 
 def input_torque_frame(node_id: int, torque_nm: float, limits: Limits = DEFAULT_LIMITS) -> tuple[int, bytes]:
     data = pack_torque(torque_nm, limits)
-    return arbitration_id(node_id, Cmd.SET_INPUT_TORQUE), data
+    return arbitration_id(node_id, _ID_INPUT_TORQUE), data
 
 
 def decode_odrive(arbitration_id: int, data: bytes, node_ids=DEFAULT_NODE_IDS, limits: Limits = DEFAULT_LIMITS) -> OdriveMessage:
