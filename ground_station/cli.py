@@ -2,8 +2,6 @@
 from __future__ import annotations
 
 import argparse
-
-from protocol.cli import OneLineParser
 import os
 import signal
 import sys
@@ -11,7 +9,8 @@ import threading
 import time
 from typing import Optional, Sequence
 
-from protocol import keys
+from protocol import argtypes as at
+from protocol.cli import OneLineParser, add_debug_flag, guarded
 
 from . import commands as gc
 from .zconf import ConfigError, ConnectError, open_session
@@ -46,54 +45,19 @@ seq gaps) at exit. It stops on SIGINT/SIGTERM or after --duration and always
 finishes the MCAP file."""
 
 
-def _positive_float(s: str) -> float:
-    try:
-        v = float(s)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {s!r}") from None
-    if not v > 0 or v != v or v == float("inf"):
-        raise argparse.ArgumentTypeError(f"must be a positive number, got {s!r}")
-    return v
-
-
-def _nonneg_float(s: str) -> float:
-    try:
-        v = float(s)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {s!r}") from None
-    if not v >= 0 or v == float("inf"):
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {s!r}")
-    return v
-
-
-def _positive_int(s: str) -> int:
-    try:
-        v = int(s)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {s!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {s!r}")
-    return v
-
-
 def _vehicle(allow_all: bool):
-    def check(s: str) -> str:
-        if allow_all and s == "*":
-            return s
-        try:
-            return keys.validate_vehicle_id(s)
-        except keys.KeyExprError as e:
-            raise argparse.ArgumentTypeError(str(e)) from None
-    return check
+    return at.vehicle_or_all if allow_all else at.vehicle_id
 
 
 def _rerun_spec(s: str) -> str:
     from .rerun_view import RerunError, parse_mode
 
     try:
-        parse_mode(s)
+        kind, arg = parse_mode(s)
     except RerunError as e:
         raise argparse.ArgumentTypeError(str(e)) from None
+    if kind == "save":
+        at.output_file(arg)  # the .rrd's folder must exist: checked now, not after the recording
     return s
 
 
@@ -116,21 +80,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--vehicle", type=_vehicle(True), default=None,
                    help="vehicle id to record, or '*' for every vehicle (default car0)")
     rec = p.add_argument_group("recording (no subcommand)")
-    rec.add_argument("--record", metavar="PATH|off", default=None,
+    rec.add_argument("--record", metavar="PATH|off", type=at.output_file_or_off, default=None,
                      help="MCAP output file (default: drift-<vehicle>-<UTC time>.mcap here); off: no file")
     rec.add_argument("--rerun", metavar="MODE", type=_rerun_spec, default="off",
                      help="spawn | connect[:URL] | save:FILE.rrd | off (default off)")
-    rec.add_argument("--duration", metavar="S", type=_positive_float, default=None,
+    rec.add_argument("--duration", metavar="S", type=at.positive_float, default=None,
                      help="stop after S seconds (default: until SIGINT/SIGTERM)")
     rec.add_argument("--no-heartbeat", action="store_true",
                      help="passive observer: send no heartbeat and declare no liveliness token")
-    rec.add_argument("--heartbeat-hz", metavar="HZ", type=_positive_float, default=10.0,
-                     help="heartbeat rate (default 10)")
-    rec.add_argument("--pose-hz", metavar="HZ", type=_nonneg_float, default=50.0,
+    rec.add_argument("--heartbeat-hz", metavar="HZ", type=at.float_range(0.0, 1000.0, "Hz", lo_open=True),
+                     default=10.0, help="heartbeat rate, (0, 1000] Hz (default 10)")
+    rec.add_argument("--pose-hz", metavar="HZ", type=at.nonneg_float, default=50.0,
                      help="rate of the derived foxglove.PoseInFrame channels, 0 = every message (default 50)")
-    rec.add_argument("--queue", metavar="N", type=_positive_int, default=200_000,
+    rec.add_argument("--queue", metavar="N", type=at.positive_int, default=200_000,
                      help="receive queue bound; beyond it messages are dropped and counted (default 200000)")
-    rec.add_argument("--status", metavar="S", type=_nonneg_float, default=0.0,
+    rec.add_argument("--status", metavar="S", type=at.nonneg_float, default=0.0,
                      help="print a status line every S seconds (default 0: only link changes and the summary)")
     sub = p.add_subparsers(dest="command", metavar="{cmd,report}", help="cmd: send a command; report: score a log",
                            description="without a subcommand, ground-station records")
@@ -143,7 +107,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--vehicle", type=_vehicle(False), default=argparse.SUPPRESS, help="vehicle id (default car0)")
     c.add_argument("--arg", metavar="K=V", action="append", default=[],
                    help="command argument (repeatable); V is JSON if it parses (2.1, true, \"x\"), else a string")
-    c.add_argument("--timeout", metavar="S", type=_positive_float, default=2.0,
+    c.add_argument("--timeout", metavar="S", type=at.positive_float, default=2.0,
                    help="how long to wait for the agent and its reply (default 2)")
     rp = sub.add_parser("report", help="metrics table of a recorded HIL run (needs the hil package)",
                         epilog=EXIT_CODES, formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -152,13 +116,14 @@ def build_parser() -> argparse.ArgumentParser:
                                     "hold phases. Logs of the real car have no truth: use --summary for those.")
     rp.add_argument("log", metavar="LOG.mcap", help="an MCAP file written by ground-station or hil")
     rp.add_argument("--json", action="store_true", help="print the metrics as JSON")
-    rp.add_argument("--window", metavar="S", type=_nonneg_float, default=None,
+    rp.add_argument("--window", metavar="S", type=at.nonneg_float, default=None,
                     help="seconds excluded after each hold starts (default: hil's)")
-    rp.add_argument("--plot", metavar="PNG", default=None, help="also write the paper-style plot")
+    rp.add_argument("--plot", metavar="PNG", type=at.output_file, default=None, help="also write the paper-style plot")
     rp.add_argument("--vehicle", type=_vehicle(False), default=argparse.SUPPRESS,
                     help="vehicle to report (default: the only one in the log)")
     rp.add_argument("--summary", action="store_true",
                     help="print the log's channels and counts instead (works for any log)")
+    add_debug_flag(p)
     return p
 
 
@@ -304,6 +269,11 @@ def cmd_report(a: argparse.Namespace) -> int:
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
+    """EXIT_CODES above; a crash is one line and exit 1 (protocol.cli.guarded)."""
+    return guarded("ground-station", _main, argv)
+
+
+def _main(argv: Sequence[str]) -> int:
     p = build_parser()
     a = p.parse_args(argv)
     command = a.command or "record"

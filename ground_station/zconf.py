@@ -21,10 +21,10 @@ class ConnectError(Exception):
 
 
 def _short(e: Exception) -> str:
-    """Zenoh errors end with the Rust source location; users need the first part only."""
-    text = str(e)
-    cut = text.find(" at /")
-    return text[:cut] if cut > 0 else text
+    """Zenoh errors carry Rust source locations and line breaks; users need one line without them."""
+    from protocol.cli import one_line
+
+    return one_line(e)
 
 
 def build_config(config_file: Optional[str] = None, connect: Sequence[str] = (), listen: Sequence[str] = (),

@@ -2,9 +2,14 @@
 from __future__ import annotations
 
 import argparse
-
-from protocol.cli import OneLineParser
 import sys
+
+from protocol import argtypes as at
+from protocol.cli import OneLineParser, add_debug_flag, guarded
+from vehicle_agent import argtypes as car_types
+
+
+IMU_LATENCY_MAX_MS = 1000.0  # beyond a second every sample is stale (the supervisor's imu_timeout is 50 ms)
 
 
 def _progress(t: float, total: float) -> None:
@@ -12,15 +17,24 @@ def _progress(t: float, total: float) -> None:
 
 
 def cmd_sim(a) -> int:
-    from .report import report
     from .sim_run import run_sim
 
     print(f"hil sim {a.scenario}: seed {a.seed}, noise {'on' if a.noise == 'on' else 'off'} -> {a.out}",
           file=sys.stderr)
     run_sim(a.scenario, a.out, seed=a.seed, noise=a.noise == "on", vehicle_id=a.vehicle, params=a.profile,
             plant_params=_plant_params(a), control_hz=a.control_hz, progress=None if a.quiet else _progress)
-    if not a.quiet:
-        print(report(a.out)[0])
+    return 0 if a.quiet else _print_report("hil sim", a.out)
+
+
+def _print_report(prog: str, path: str) -> int:
+    """The table after a run; a run that cannot be scored (it never held a drift) is exit 1, one line."""
+    from .report import report
+
+    try:
+        print(report(path)[0])
+    except ValueError as e:
+        print(f"{prog}: {path}: cannot score the run: {e}", file=sys.stderr)
+        return 1
     return 0
 
 
@@ -38,36 +52,10 @@ def cmd_report(a) -> int:
     return 0
 
 
-def _plant_assignment(text: str):
-    """argparse type of --plant NAME=VALUE: checked against vehicle_agent.params.FIELDS at parse time."""
-    from vehicle_agent.params import ParamError, parse_assignment
-
-    try:
-        return parse_assignment(text)
-    except ParamError as e:
-        raise argparse.ArgumentTypeError(str(e)) from None
-
-
-def _field_value(name: str):
-    """argparse type of the --plant-mu / --plant-calpha aliases: the same check as --plant NAME=VALUE."""
-    def conv(text: str) -> float:
-        from vehicle_agent.params import ParamError, check_field
-
-        try:
-            return check_field(name, float(text))
-        except ValueError as e:
-            raise argparse.ArgumentTypeError(str(e) if isinstance(e, ParamError) else f"{name}={text!r}: not a number")
-    conv.__name__ = name
-    return conv
-
-
-def _profile_arg(text: str):
-    from vehicle_agent.profiles import ProfileError, resolve
-
-    try:
-        return resolve(text)
-    except ProfileError as e:
-        raise argparse.ArgumentTypeError(str(e)) from None
+# the argparse types of the car flags live in vehicle_agent/argtypes.py (bounds: params.FIELDS); old names kept
+_plant_assignment = car_types.field_assignment
+_field_value = car_types.field_value
+_profile_arg = car_types.profile
 
 
 def plant_overrides(a) -> dict:
@@ -105,7 +93,6 @@ def add_car_args(p: argparse.ArgumentParser) -> None:
 
 def cmd_run(a) -> int:
     from .can_lockstep import LockstepRun, RunConfig
-    from .report import report
 
     try:
         faults = [_parse_fault(f) for f in a.fault]
@@ -120,12 +107,14 @@ def cmd_run(a) -> int:
           file=sys.stderr)
     run = LockstepRun(rc, out=a.out, progress=None if a.quiet else _progress)
     replies = run.run()
-    for verb, ok, why in replies:
-        if not ok:
-            print(f"  command {verb} refused: {why}", file=sys.stderr)
-    if not a.quiet:
-        print(report(a.out)[0])
-    return 0
+    refused = [(verb, why) for verb, ok, why in replies if not ok]
+    for verb, why in refused:
+        print(f"  command {verb} refused: {why}", file=sys.stderr)
+    if any(verb in ("arm", a.scenario) for verb, _ in refused):  # never flown: not a success, whatever the log says
+        print(f"hil run: the {a.scenario} was not flown (the agent refused it); the log {a.out} shows why",
+              file=sys.stderr)
+        return 1
+    return 0 if a.quiet else _print_report("hil run", a.out)
 
 
 def cmd_plant(a) -> int:
@@ -178,11 +167,12 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Run a manoeuvre in lockstep (plant 1 kHz, controller 200 Hz) faster than real "
                        "time and write an MCAP log; prints the paper's error table.")
     p.add_argument("scenario", choices=["circle", "figure-eight"], help="manoeuvre to fly")
-    p.add_argument("--seed", type=int, default=0, help="noise seed (same seed -> byte-identical log)")
-    p.add_argument("--out", default="run.mcap", help="MCAP log to write (default run.mcap)")
+    p.add_argument("--seed", type=at.seed, default=0, help="noise seed >= 0 (same seed -> byte-identical log)")
+    p.add_argument("--out", type=at.output_file, default="run.mcap", help="MCAP log to write (default run.mcap)")
     p.add_argument("--noise", choices=["on", "off"], default="on", help="sensor noise (default on)")
-    p.add_argument("--vehicle", default="car0", help="vehicle id in the log's topics (default car0)")
-    p.add_argument("--control-hz", type=int, default=200, help="controller rate (default 200; plant runs at 1 kHz)")
+    p.add_argument("--vehicle", type=at.vehicle_id, default="car0", help="vehicle id in the log's topics (default car0)")
+    p.add_argument("--control-hz", type=at.control_hz, default=200,
+                   help="controller rate, a divisor of the plant's 1000 Hz (default 200)")
     add_car_args(p)
     p.add_argument("--quiet", action="store_true", help="no progress and no table")
     p.set_defaults(func=cmd_sim)
@@ -192,14 +182,16 @@ def build_parser() -> argparse.ArgumentParser:
                        "controllers and IMU exchanging real CAN frames on an in-process bus, on one simulated "
                        "clock. Logs truth, telemetry and every CAN frame to MCAP; prints the paper's table.")
     p.add_argument("scenario", choices=["circle", "figure-eight"], help="manoeuvre to fly")
-    p.add_argument("--seed", type=int, default=0, help="noise seed (same seed -> byte-identical log)")
-    p.add_argument("--out", default="run.mcap", help="MCAP log to write (default run.mcap)")
-    p.add_argument("--vehicle", default="car0", help="vehicle id (default car0)")
-    p.add_argument("--control-hz", type=int, default=200, help="agent control rate (default 200)")
+    p.add_argument("--seed", type=at.seed, default=0, help="noise seed >= 0 (same seed -> byte-identical log)")
+    p.add_argument("--out", type=at.output_file, default="run.mcap", help="MCAP log to write (default run.mcap)")
+    p.add_argument("--vehicle", type=at.vehicle_id, default="car0", help="vehicle id (default car0)")
+    p.add_argument("--control-hz", type=at.control_hz, default=200,
+                   help="agent control rate, a divisor of the plant's 1000 Hz (default 200)")
     p.add_argument("--imu", choices=["ideal", "default", "realistic"], default="default",
                    help="IMU model: ideal (quantisation only), default (white noise), realistic (+ turn-on "
                    "bias and bias random walk)")
-    p.add_argument("--imu-latency-ms", type=float, default=0.0, help="delay on every IMU sample [ms]")
+    p.add_argument("--imu-latency-ms", type=at.float_range(0.0, IMU_LATENCY_MAX_MS, "ms"), default=0.0,
+                   help=f"delay on every IMU sample, 0..{IMU_LATENCY_MAX_MS:g} ms (default 0)")
     add_car_args(p)
     p.add_argument("--estimator", choices=["ukf", "none"], default="ukf", help="agent's sideslip estimator")
     p.add_argument("--bus", choices=["lockstep", "virtual"], default="lockstep",
@@ -218,12 +210,14 @@ def build_parser() -> argparse.ArgumentParser:
                        "bus, a ground-station process recording MCAP and streaming to Rerun over loopback Zenoh, "
                        "command the manoeuvre over Zenoh, stop cleanly and print the paper's table.")
     p.add_argument("--manoeuvre", choices=["circle", "figure-eight"], default="figure-eight", help="what to fly")
-    p.add_argument("--duration", type=float, default=40.0, help="longest time to wait for the manoeuvre [s]")
-    p.add_argument("--out", default=None, help="run directory (default runs/demo-<time>/ here)")
+    p.add_argument("--duration", type=at.positive_float, default=40.0,
+                   help="longest time to wait for the manoeuvre [s] (> 0)")
+    p.add_argument("--out", type=at.output_dir, default=None, help="run directory (default runs/demo-<time>/ here)")
     p.add_argument("--headless", action="store_true", help="save a .rrd instead of spawning the Rerun viewer")
-    p.add_argument("--seed", type=int, default=0, help="sensor noise seed")
+    p.add_argument("--seed", type=at.seed, default=0, help="sensor noise seed >= 0")
     p.add_argument("--imu", choices=["ideal", "default", "realistic"], default="default", help="IMU model")
-    p.add_argument("--hold", type=float, default=None, help="hold phase length [s] (default: the parameter file's)")
+    p.add_argument("--hold", type=at.positive_float, default=None,
+                   help="hold phase length [s] (> 0; default: the parameter file's)")
     add_car_args(p)
     p.set_defaults(func=cmd_demo)
 
@@ -231,13 +225,14 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Run the virtual car in real time on a CAN channel, so a vehicle-agent in "
                        "another process drives it (e.g. both on vcan0).")
     p.add_argument("--can", required=True, metavar="CHANNEL", help="vcan0 / can0 (socketcan) or virtual:<name>")
-    p.add_argument("--vehicle", default="car0", help="vehicle id for the truth topic (default car0)")
-    p.add_argument("--seed", type=int, default=0, help="sensor noise seed")
+    p.add_argument("--vehicle", type=at.vehicle_id, default="car0", help="vehicle id for the truth topic (default car0)")
+    p.add_argument("--seed", type=at.seed, default=0, help="sensor noise seed >= 0")
     p.add_argument("--imu", choices=["ideal", "default", "realistic"], default="default", help="IMU model")
     add_car_args(p)
-    p.add_argument("--time-scale", type=float, default=1.0, help="slow the clock (e.g. 0.1 under emulation)")
-    p.add_argument("--duration", type=float, default=None, help="stop after this many (scaled) seconds")
-    p.add_argument("--out", default=None, help="write truth to this MCAP file")
+    p.add_argument("--time-scale", type=at.time_scale, default=1.0,
+                   help="slow the clock, in (0, 1] (e.g. 0.1 under emulation; default 1)")
+    p.add_argument("--duration", type=at.positive_float, default=None, help="stop after this many (scaled) seconds")
+    p.add_argument("--out", type=at.output_file, default=None, help="write truth to this MCAP file")
     p.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT",
                    help="publish truth on hil/<vid>/truth via this Zenoh endpoint (repeatable)")
     p.add_argument("--zenoh-listen", action="append", default=[], metavar="ENDPOINT",
@@ -249,9 +244,12 @@ def build_parser() -> argparse.ArgumentParser:
                        "error over the hold phases, and commanded-vs-actual torque per wheel.")
     p.add_argument("log", help="MCAP file written by hil sim / hil run / ground-station")
     p.add_argument("--json", action="store_true", help="one JSON object instead of the table")
-    p.add_argument("--plot", metavar="PNG", help="also draw r/beta/u vs reference, torques and trajectory")
-    p.add_argument("--window", type=float, default=1.0, help="settling window excluded after each hold start [s]")
-    p.add_argument("--vehicle", default=None, help="vehicle id to report (default: the only one in the log)")
+    p.add_argument("--plot", metavar="PNG", type=at.output_file,
+                   help="also draw r/beta/u vs reference, torques and trajectory")
+    p.add_argument("--window", type=at.nonneg_float, default=1.0,
+                   help="settling window excluded after each hold start [s] (>= 0)")
+    p.add_argument("--vehicle", type=at.vehicle_id, default=None,
+                   help="vehicle id to report (default: the only one in the log)")
     p.set_defaults(func=cmd_report)
 
     from .fault_matrix import add_faults_parser
@@ -259,17 +257,18 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_replay_parser(sub)
     add_faults_parser(sub)
+    add_debug_flag(ap)
     return ap
 
 
+def _main(argv: list[str]) -> int:
+    a = build_parser().parse_args(argv)
+    return a.func(a)
+
+
 def main(argv: list[str] | None = None) -> int:
-    ap = build_parser()
-    a = ap.parse_args(argv)
-    try:
-        return a.func(a)
-    except KeyboardInterrupt:
-        print("hil: interrupted", file=sys.stderr)
-        return 130
+    """Exit 2: bad command line (one line); 1: the run failed (one line, traceback in a crash file or --debug)."""
+    return guarded("hil", _main, argv)
 
 
 if __name__ == "__main__":

@@ -65,6 +65,7 @@ import uuid
 from dataclasses import asdict, dataclass, field
 from typing import Callable, Optional, Sequence
 
+from protocol import argtypes as at
 from protocol import keys
 from protocol import odrive as od
 from protocol.mcap_log import read_messages
@@ -586,12 +587,12 @@ def add_faults_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--only", action="append", default=[], metavar="NAME",
                    help="run only these rows (repeatable), e.g. --only link-loss --only can-fuzz")
     p.add_argument("--list", action="store_true", help="list the rows and exit")
-    p.add_argument("--at", type=float, default=6.0, help="fault time in s into the run (default 6.0: ~0.7 s "
+    p.add_argument("--at", type=at.positive_float, default=6.0, help="fault time in s into the run (default 6.0: ~0.7 s "
                    "into the circle's hold)")
     p.add_argument("--estimator", choices=["ukf", "none"], default="ukf",
                    help="agent's estimator (default ukf, as on the car; none is ~20%% cheaper)")
-    p.add_argument("--seed", type=int, default=0, help="noise and fuzz seed")
-    p.add_argument("--out-dir", default=None, help="keep each row's MCAP log here (default: temp, removed)")
+    p.add_argument("--seed", type=at.seed, default=0, help="noise and fuzz seed >= 0")
+    p.add_argument("--out-dir", type=at.output_dir, default=None, help="keep each row's MCAP log here (default: temp, removed)")
     p.add_argument("--quiet", action="store_true", help="no progress on stderr")
     p.set_defaults(func=cmd_faults)
     return p
@@ -650,11 +651,10 @@ def _clean(x):
 
 
 def main(argv: Optional[list] = None) -> int:
-    ap = argparse.ArgumentParser(prog="hil-faults")
-    sub = ap.add_subparsers(dest="cmd", required=True)
-    add_faults_parser(sub)
-    a = ap.parse_args(["faults"] + list(argv if argv is not None else sys.argv[1:]))
-    return a.func(a)
+    """`python -m hil.fault_matrix ...`, the same as `hil faults ...`."""
+    from hil.cli import main as hil_main
+
+    return hil_main(["faults", *(argv if argv is not None else sys.argv[1:])])
 
 
 if __name__ == "__main__":

@@ -40,6 +40,8 @@ from collections import defaultdict
 from dataclasses import dataclass, field
 from typing import Any, Iterable, Optional, Sequence
 
+from protocol import argtypes as at
+
 REGENERATE_HINT = "if this change is intended, run python tests/data/regenerate.py (and commit the new golden logs)"
 
 # ODrive CANSimple command ids the agent (not the controller) sends; with the
@@ -1171,8 +1173,8 @@ def _parse_kv(items: Iterable[str], what: str) -> dict:
             out[k.strip()] = float(v)
         except ValueError:
             raise ReplayError(f"{what} {s!r}: expected KEY=NUMBER") from None
-        if not sep:
-            raise ReplayError(f"{what} {s!r}: expected KEY=NUMBER")
+        if not sep or not math.isfinite(out[k.strip()]):
+            raise ReplayError(f"{what} {s!r}: expected KEY=NUMBER, a finite number")
     return out
 
 
@@ -1184,7 +1186,7 @@ def _parse_commands(items: Iterable[str]) -> list[tuple[str, float]]:
             out.append((v, float(t)))
         except ValueError:
             raise ReplayError(f"--command {s!r}: expected VERB@SECONDS, e.g. arm@0.6") from None
-        if not sep or not v:
+        if not sep or not v or not 0 <= out[-1][1] < math.inf:
             raise ReplayError(f"--command {s!r}: expected VERB@SECONDS, e.g. arm@0.6")
     return out
 
@@ -1201,28 +1203,29 @@ def add_replay_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("log", help="MCAP run log (hil run) or CAN capture (.log candump -L, .asc, .blf, ...)")
     p.add_argument("--mode", choices=["auto", "agent", "plant"], default="auto",
                    help="auto: every replay the source allows (default)")
-    p.add_argument("--vehicle", default=None, help="vehicle id (default: the only one in the log)")
-    p.add_argument("--controller-file", default=None, metavar="TOML",
+    p.add_argument("--vehicle", type=at.vehicle_id, default=None, help="vehicle id (default: the only one in the log)")
+    p.add_argument("--controller-file", type=at.input_file, default=None, metavar="TOML",
                    help="agent replay with this controller parameter file instead of the built-in one")
     p.add_argument("--set", action="append", default=[], metavar="TABLE.KEY=VALUE",
                    help="override a controller parameter for the agent replay (repeatable), "
                    "e.g. circle.gains.kp_r=0.7")
     p.add_argument("--estimator", choices=["ukf", "none"], default=None,
                    help="agent's estimator (default: the log's metadata, else ukf)")
-    p.add_argument("--control-hz", type=int, default=None, help="agent rate (default: metadata, else 200)")
+    p.add_argument("--control-hz", type=at.control_hz, default=None, help="agent rate (default: metadata, else 200)")
     p.add_argument("--plan-override", action="append", default=[], metavar="KEY=NUMBER",
                    help="manoeuvre table override the run used, e.g. hold_s=2 (default: metadata)")
     p.add_argument("--tol", action="append", default=[], metavar="KEY=NUMBER",
                    help=f"plant replay tolerance override ({', '.join(DEFAULT_TOLERANCES)})")
-    p.add_argument("--seed", type=int, default=None, help="plant/sensor seed (default: metadata, else 0)")
+    p.add_argument("--seed", type=at.seed, default=None, help="plant/sensor seed >= 0 (default: metadata, else 0)")
     p.add_argument("--command", action="append", default=[], metavar="VERB@SECONDS",
                    help="capture only: a command the agent got (repeatable; default: inferred from the frames)")
     p.add_argument("--scenario", choices=["circle", "figure-eight"], default=None,
                    help="capture only: the manoeuvre started (default circle)")
-    p.add_argument("--closed-loop", metavar="OUT.mcap", nargs="?", const="", default=None,
+    p.add_argument("--closed-loop", metavar="OUT.mcap", nargs="?", const="", default=None, type=at.output_file,
                    help="also fly the logged run again, closed loop, with the replay's agent (same seed, faults "
                    "and command times) and print the report table deltas; the rerun is written to OUT.mcap")
-    p.add_argument("--window", type=float, default=1.0, help="--closed-loop: settling window of the table [s]")
+    p.add_argument("--window", type=at.nonneg_float, default=1.0,
+                   help="--closed-loop: settling window of the table [s] (>= 0)")
     p.add_argument("--strict", action="store_true",
                    help="capture only: count a non-identical agent replay as a failure (for lockstep captures)")
     p.add_argument("--json", action="store_true", help="one JSON summary line after the report")
@@ -1231,9 +1234,12 @@ def add_replay_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def cmd_replay(a) -> int:
+    from vehicle_agent.manoeuvres import ParamsError
+    from vehicle_agent.safety import SafetyConfigError
+
     try:
         return _cmd_replay(a)
-    except ReplayError as e:
+    except (ReplayError, ParamsError, SafetyConfigError) as e:  # unusable input (log, --controller-file, --set)
         print(f"hil replay: {e}", file=sys.stderr)
         return 2
 
@@ -1308,12 +1314,10 @@ def _cmd_replay(a) -> int:
 
 
 def main(argv: Optional[list[str]] = None) -> int:
-    """`python -m hil.replay LOG ...` until hil/cli.py registers the subcommand."""
-    ap = argparse.ArgumentParser(prog="hil")
-    sub = ap.add_subparsers(dest="cmd", required=True)
-    add_replay_parser(sub)
-    a = ap.parse_args(["replay", *(sys.argv[1:] if argv is None else argv)])
-    return a.func(a)
+    """`python -m hil.replay LOG ...`, the same as `hil replay LOG ...`."""
+    from hil.cli import main as hil_main
+
+    return hil_main(["replay", *(sys.argv[1:] if argv is None else argv)])
 
 
 if __name__ == "__main__":

@@ -195,13 +195,17 @@ def test_cli_build_info_query(tmp_path, capsys):
     np.testing.assert_allclose(json.loads(q.stdout)["tau"], eq.solve(2.0, math.radians(-30), 2.8).tau, atol=1e-6)
     capsys.readouterr()
     for argv in (["query", str(out), "--u", "3", "--beta-deg", "-30"],
-                 ["query", str(tmp_path / "none.npz"), "--u", "2", "--beta-deg", "-30"],
-                 ["build", "--r", "2.8", "--out", str(out), "--u-step", "0.3"],
-                 ["build", "--r", "-2.8", "--out", str(out)],
-                 ["build", "--r", "2.8", "--out", str(out), "--seed-u", "2.0"]):
+                 ["query", str(tmp_path / "none.npz"), "--u", "2", "--beta-deg", "-30"]):
         assert eqmap.main(argv) == 1
         e = capsys.readouterr()
         assert e.out == "" and e.err.startswith("error: ") and e.err.count("\n") == 1, (argv, e)
+    for argv in (["build", "--r", "2.8", "--out", str(out), "--u-step", "0.3"],  # bad flags: usage, exit 2
+                 ["build", "--r", "-2.8", "--out", str(out)],
+                 ["build", "--r", "2.8", "--out", str(out), "--seed-u", "2.0"]):
+        with pytest.raises(SystemExit) as ex:
+            eqmap.main(argv)
+        e = capsys.readouterr()
+        assert ex.value.code == 2 and e.out == "" and e.err.count("\n") == 1 and "error: " in e.err, (argv, e)
 
 
 def test_every_cli_flag_has_help():

@@ -2,14 +2,32 @@
 from __future__ import annotations
 
 import argparse
-
-from protocol.cli import OneLineParser
 import signal
 import sys
 import threading
 
-EXIT_DEVICE = 1  # CAN device missing or unusable (systemd may retry: it can appear later)
-EXIT_CONFIG = 78  # EX_CONFIG: bad configuration, do not restart (deploy/systemd/vehicle-agent.service)
+from protocol import argtypes as at
+from protocol.cli import OneLineParser, add_debug_flag, guarded, one_line
+
+from . import argtypes as car_types
+
+EXIT_DEVICE = 1  # CAN device missing or unusable (systemd may retry: it can appear later); also a crash
+EXIT_USAGE = 2  # bad command line, checked before anything starts (do not restart)
+EXIT_CONFIG = 78  # EX_CONFIG: a config file is missing or has a bad value (do not restart)
+
+EXIT_CODES = """exit status:
+  0   stopped cleanly (SIGINT/SIGTERM or --duration), axes idle
+  1   the CAN device is missing or unusable (systemd retries: it may appear later), or a runtime failure
+      (one line here; the traceback in a crash file, or on stderr with --debug)
+  2   usage error: a bad flag or value, e.g. --control-hz 0, --vehicle a/b, --profile nope, --log in a
+      missing folder (nothing was started)
+  78  a config file is missing or has a bad value: --config (Zenoh JSON5, or a bad --listen/--connect
+      endpoint), --controller-params, --safety-limits (checked before the CAN bus is opened)
+deploy/systemd/vehicle-agent.service does not restart on 2 or 78 (RestartPreventExitStatus)."""
+
+
+class ConfigError(Exception):
+    """A config file the agent was given cannot be used: exit EXIT_CONFIG before the bus opens."""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -17,48 +35,70 @@ def build_parser() -> argparse.ArgumentParser:
         prog="vehicle-agent",
         description="Drive the four motor controllers over CAN, estimate the car's state, run the pulse-hold "
         "drift controller behind the safety supervisor, and publish telemetry / take commands over Zenoh. "
-        "Starts disarmed; a ground station must arm it and keep its heartbeat alive.")
+        "Starts disarmed; a ground station must arm it and keep its heartbeat alive.",
+        epilog=EXIT_CODES, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--can", required=True, metavar="CHANNEL",
                     help="CAN channel: can0 / vcan0 (socketcan), virtual:<name> (python-can in-process bus), "
                     "or <python-can interface>:<channel>")
-    ap.add_argument("--vehicle", default="car0", help="vehicle id used in every Zenoh key (default car0)")
+    ap.add_argument("--vehicle", type=at.vehicle_id, default="car0",
+                    help="vehicle id used in every Zenoh key (default car0)")
     ap.add_argument("--config", default=None, help="Zenoh JSON5 config file (deploy/zenoh/agent.json5)")
     ap.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
                     help="Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable; overrides --config)")
     ap.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
                     help="Zenoh endpoint to connect to (repeatable; overrides --config)")
-    ap.add_argument("--profile", default="sim", metavar="NAME|FILE.toml",
+    ap.add_argument("--profile", type=car_types.profile, default="sim", metavar="NAME|FILE.toml",
                     help="vehicle profile: sim (tau_max 0.8 N m), hardware (1.2 N m) or a profile file (hil fit --out)")
-    ap.add_argument("--control-hz", type=int, default=200, help="control rate [Hz] (default 200)")
+    ap.add_argument("--control-hz", type=at.control_hz, default=200,
+                    help="control rate [Hz], a divisor of 1000 (the HIL plant's rate) >= 10 (default 200)")
     ap.add_argument("--estimator", choices=["ukf", "none"], default="ukf", help="sideslip estimator (default ukf)")
-    ap.add_argument("--time-scale", type=float, default=1.0,
-                    help="run the clock slower than real time (e.g. 0.1 under emulation); 1.0 on the car")
-    ap.add_argument("--duration", type=float, default=None, help="exit (axes idle) after this many seconds")
+    ap.add_argument("--time-scale", type=at.time_scale, default=1.0,
+                    help="run the clock slower than real time, in (0, 1] (e.g. 0.1 under emulation); 1.0 on the car")
+    ap.add_argument("--duration", type=at.positive_float, default=None,
+                    help="exit (axes idle) after this many seconds (> 0)")
     ap.add_argument("--controller-params", default=None, help="controller parameter file (TOML)")
     ap.add_argument("--safety-limits", default=None, help="safety limits file (TOML)")
-    ap.add_argument("--log", default=None, metavar="PATH.mcap",
+    ap.add_argument("--log", type=at.output_file, default=None, metavar="PATH.mcap",
                     help="also record this agent's CAN traffic and telemetry locally (crash-tolerant MCAP)")
+    add_debug_flag(ap)
     return ap
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = build_parser()
-    a = ap.parse_args(argv)
-    from .profiles import ProfileError, resolve
+def preflight(a: argparse.Namespace, p) -> None:
+    """Load every config file the agent will use, as the agent will, before the CAN bus is opened.
+
+    A bad value found here stops the agent disarmed with one line; found in
+    Agent(), it would be after the bus (and the Zenoh session) were up.
+    """
+    from . import manoeuvres, safety
+    from .telemetry import LinkConfig, LinkError, zenoh_config
 
     try:
-        p = resolve(a.profile)  # before the bus opens: a bad profile never gets near the car
-    except ProfileError as e:
-        ap.error(f"--profile: {e}")
+        cfg = manoeuvres.load_params_file(a.controller_params)
+        manoeuvres.controller_params(cfg, p)
+        for name in manoeuvres.MANOEUVRES:
+            manoeuvres.plan(name, cfg, p)  # solves the equilibria: a plan this car cannot fly is refused now
+        safety.load_limits(a.safety_limits, p)
+        zenoh_config(LinkConfig(vehicle_id=a.vehicle, listen=tuple(a.listen), connect=tuple(a.connect),
+                                config_file=a.config).validated())
+    except (ValueError, LinkError) as e:  # ParamsError, SafetyConfigError, InfeasibleEquilibrium, LinkError
+        raise ConfigError(one_line(e)) from None
+
+
+def _main(argv: list[str]) -> int:
+    ap = build_parser()
+    a = ap.parse_args(argv)
+    p = a.profile  # a VehicleParams: car_types.profile resolved it (argparse also converts the default "sim")
+    try:
+        preflight(a, p)
+    except ConfigError as e:
+        print(f"vehicle-agent: {e}", file=sys.stderr)
+        return EXIT_CONFIG
     from .can_io import BusOpenError, CanIO, open_bus
     from .clock import MonotonicClock
     from .loop import Agent, AgentConfig
     from .odrive_driver import ODriveDriver
-    try:
-        clock = MonotonicClock(a.time_scale)
-    except ValueError as e:
-        print(f"vehicle-agent: {e}", file=sys.stderr)
-        return 2
+    clock = MonotonicClock(a.time_scale)
     driver = ODriveDriver(gear_ratio=p.gear_ratio, wheel_dir=p.wheel_dir, wheel_tau_max=p.tau_max)
     filters = driver.can_filters() + [{"can_id": 0x080, "can_mask": 0x7E0, "extended": False}]
     try:
@@ -81,20 +121,22 @@ def main(argv: list[str] | None = None) -> int:
 
         try:
             box = BlackBox(a.log, a.vehicle)
-        except OSError as e:
+        except OSError as e:  # the folder was checked at parse time; this is a runtime failure (disk, race)
             link.close()
             bus.shutdown()
-            print(f"vehicle-agent: cannot write {a.log}: {e}", file=sys.stderr)
-            return EXIT_CONFIG
+            print(f"vehicle-agent: cannot write {a.log}: {e.strerror or e}", file=sys.stderr)
+            return EXIT_DEVICE
         link = TeeLink(link, box)
     try:
         agent = Agent(AgentConfig(vehicle_id=a.vehicle, control_hz=a.control_hz, params=p, estimator=a.estimator,
                                   controller_file=a.controller_params, safety_file=a.safety_limits),
                       CanIO(bus, driver, tap=box.frame if box else None), link, clock)
-    except (ValueError, OSError) as e:
+    except (ValueError, OSError) as e:  # preflight() loaded the same files: only a file changed since gets here
         link.close()
         bus.shutdown()
-        print(f"vehicle-agent: {e}", file=sys.stderr)
+        if box:
+            box.close()
+        print(f"vehicle-agent: {one_line(e)}", file=sys.stderr)
         return EXIT_CONFIG
     stop = threading.Event()
 
@@ -115,6 +157,11 @@ def main(argv: list[str] | None = None) -> int:
             box.close()
     print(f"vehicle-agent {a.vehicle}: stopped, axes idle", file=sys.stderr)
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Exit codes: EXIT_CODES above (the systemd unit relies on 2 and 78 meaning "do not restart")."""
+    return guarded("vehicle-agent", _main, argv)
 
 
 if __name__ == "__main__":

@@ -376,26 +376,35 @@ def _grid(lo: float, hi: float, step: float) -> np.ndarray:
 
 
 def _parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="python -m vehicle_agent.eqmap",
-                                 description="Build or inspect a precomputed drift-equilibrium map.")
+    from protocol import argtypes as at
+    from protocol.cli import OneLineParser
+
+    from . import argtypes as car_types
+
+    ap = OneLineParser(prog="python -m vehicle_agent.eqmap",
+                       description="Build or inspect a precomputed drift-equilibrium map.")
     sub = ap.add_subparsers(dest="cmd", required=True)
     bp = sub.add_parser("build", help="solve a (u, beta) grid at one yaw rate and write the map file")
-    bp.add_argument("--r", type=float, required=True, help="yaw rate |r*| [rad/s] (> 0); the mirror serves -r")
-    bp.add_argument("--out", required=True, help="output file (.npz)")
-    bp.add_argument("--profile", default="sim", help="vehicle profile: sim, hardware or a profile file (default sim)")
-    bp.add_argument("--u-min", type=float, default=1.5, help="lowest speed u* [m/s] (default 1.5)")
-    bp.add_argument("--u-max", type=float, default=2.5, help="highest speed u* [m/s] (default 2.5)")
-    bp.add_argument("--u-step", type=float, default=0.05, help="speed grid step [m/s] (default 0.05)")
-    bp.add_argument("--beta-min-deg", type=float, default=-40.0, help="lowest sideslip for r>0 [deg] (default -40)")
-    bp.add_argument("--beta-max-deg", type=float, default=0.0, help="highest sideslip for r>0 [deg] (default 0)")
-    bp.add_argument("--beta-step-deg", type=float, default=0.5, help="sideslip grid step [deg] (default 0.5)")
-    bp.add_argument("--seed-u", type=float, help="speed of the node the continuation starts from [m/s] "
+    deg = at.float_range(-90.0, 90.0, "deg")
+    bp.add_argument("--r", type=at.positive_float, required=True,
+                    help="yaw rate |r*| [rad/s] (> 0); the mirror serves -r")
+    bp.add_argument("--out", type=at.output_file, required=True, help="output file (.npz)")
+    bp.add_argument("--profile", type=car_types.profile, default="sim",
+                    help="vehicle profile: sim, hardware or a profile file (default sim)")
+    bp.add_argument("--u-min", type=at.positive_float, default=1.5, help="lowest speed u* [m/s] (default 1.5)")
+    bp.add_argument("--u-max", type=at.positive_float, default=2.5, help="highest speed u* [m/s] (default 2.5)")
+    bp.add_argument("--u-step", type=at.positive_float, default=0.05, help="speed grid step [m/s] (default 0.05)")
+    bp.add_argument("--beta-min-deg", type=deg, default=-40.0, help="lowest sideslip for r>0 [deg] (default -40)")
+    bp.add_argument("--beta-max-deg", type=deg, default=0.0, help="highest sideslip for r>0 [deg] (default 0)")
+    bp.add_argument("--beta-step-deg", type=at.positive_float, default=0.5,
+                    help="sideslip grid step [deg] (default 0.5)")
+    bp.add_argument("--seed-u", type=at.positive_float, help="speed of the node the continuation starts from [m/s] "
                     "(default: the lowest-cost feasible node)")
-    bp.add_argument("--seed-beta-deg", type=float, help="sideslip of the seed node [deg]; needs --seed-u")
-    bp.add_argument("--gap-rel", type=float, default=GAP_REL,
+    bp.add_argument("--seed-beta-deg", type=deg, help="sideslip of the seed node [deg]; needs --seed-u")
+    bp.add_argument("--gap-rel", type=at.nonneg_float, default=GAP_REL,
                     help=f"how much more a continued branch may cost than the node's global minimum, relative "
                          f"(default {GAP_REL})")
-    bp.add_argument("--seam-tol", type=float, default=SEAM_TOL,
+    bp.add_argument("--seam-tol", type=at.positive_float, default=SEAM_TOL,
                     help=f"largest distance [N m] of an interpolated torque from the equilibrium the solver reaches "
                          f"from it before the map refuses to interpolate there (default {SEAM_TOL})")
     bp.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
@@ -403,25 +412,35 @@ def _parser() -> argparse.ArgumentParser:
     ip.add_argument("path", help="map file (.npz)")
     qp = sub.add_parser("query", help="interpolate torques from a map file")
     qp.add_argument("path", help="map file (.npz)")
-    qp.add_argument("--u", type=float, required=True, help="speed u* [m/s]")
-    qp.add_argument("--beta-deg", type=float, required=True, help="sideslip beta* [deg]")
+    qp.add_argument("--u", type=at.finite_float, required=True, help="speed u* [m/s]")
+    qp.add_argument("--beta-deg", type=deg, required=True, help="sideslip beta* [deg]")
     qp.add_argument("--r-sign", type=int, choices=(1, -1), default=1, help="sign of r*: 1 (CCW) or -1 (CW)")
     return ap
 
 
 def main(argv: list[str] | None = None) -> int:
-    from .profiles import ProfileError, resolve as profile
+    """Exit 0 done, 1 a map that cannot be built or read, 2 a bad command line."""
+    from protocol.cli import guarded
 
-    a = _parser().parse_args(argv)
-    try:
-        if a.cmd == "build":
-            if (a.seed_u is None) != (a.seed_beta_deg is None):
-                raise ValueError("give both --seed-u and --seed-beta-deg, or neither")
+    return guarded("python -m vehicle_agent.eqmap", _main, argv)
+
+
+def _main(argv: list[str]) -> int:
+    ap = _parser()
+    a = ap.parse_args(argv)
+    if a.cmd == "build":  # flag combinations are usage errors too: exit 2 before any solving
+        if (a.seed_u is None) != (a.seed_beta_deg is None):
+            ap.error("give both --seed-u and --seed-beta-deg, or neither")
+        try:
             ug = _grid(a.u_min, a.u_max, a.u_step)
             bg = np.radians(_grid(a.beta_min_deg, a.beta_max_deg, a.beta_step_deg))
+        except ValueError as exc:
+            ap.error(f"grid: {exc}")
+    try:
+        if a.cmd == "build":
             seed = None if a.seed_u is None else (a.seed_u, math.radians(a.seed_beta_deg))
-            cmdline = "python -m vehicle_agent.eqmap " + " ".join(sys.argv[1:] if argv is None else argv)
-            m = build_map(ug, bg, a.r, profile(a.profile), seed=seed, gap_rel=a.gap_rel, seam_tol=a.seam_tol,
+            cmdline = "python -m vehicle_agent.eqmap " + " ".join(argv)
+            m = build_map(ug, bg, a.r, a.profile, seed=seed, gap_rel=a.gap_rel, seam_tol=a.seam_tol,
                           progress=None if a.quiet else (lambda s: print(s, file=sys.stderr, flush=True)),
                           command=cmdline)
             path = m.save(a.out)
@@ -432,9 +451,6 @@ def main(argv: list[str] | None = None) -> int:
         else:
             t = EquilibriumMap.load(a.path).tau(a.u, math.radians(a.beta_deg), a.r_sign)
             print(json.dumps({"tau": list(t)}))
-    except ProfileError as exc:
-        print(f"python -m vehicle_agent.eqmap: error: --profile: {exc}", file=sys.stderr)
-        return 2
     except (MapError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1

@@ -409,30 +409,33 @@ def solve(
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Exit 0 with the torques, 1 if no equilibrium exists, 2 for a bad command line."""
+    from protocol.cli import guarded
+
+    return guarded("python -m vehicle_agent.equilibrium", _main, argv)
+
+
+def _main(argv: list[str]) -> int:
+    from protocol import argtypes as at
     from protocol.cli import OneLineParser
 
-    from .params import ParamError, field_names, parse_assignments, with_overrides
-    from .profiles import ProfileError, resolve
+    from . import argtypes as car_types
+    from .params import field_names, with_overrides
 
     ap = OneLineParser(prog="python -m vehicle_agent.equilibrium",
                        description="Solve the paper's drift equilibrium for (u, beta, r) on a car: does this drift "
                        "exist, and with which torques? Exit 0 with the torques, 1 if no equilibrium exists.")
-    ap.add_argument("--u", type=float, required=True, help="longitudinal speed u* [m/s]")
-    ap.add_argument("--beta-deg", type=float, required=True, help="sideslip beta* [deg]; CCW drift (r>0) has beta<0")
-    ap.add_argument("--r", type=float, required=True, help="yaw rate r* [rad/s], positive CCW")
-    ap.add_argument("--profile", default="sim", help="vehicle profile: sim (tau_max 0.8), hardware (1.2) or a "
-                    "profile file (.toml)")
-    ap.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+    ap.add_argument("--u", type=at.positive_float, required=True, help="longitudinal speed u* [m/s] (> 0)")
+    ap.add_argument("--beta-deg", type=at.float_range(-90.0, 90.0, "deg"), required=True,
+                    help="sideslip beta* [deg]; CCW drift (r>0) has beta<0")
+    ap.add_argument("--r", type=at.finite_float, required=True, help="yaw rate r* [rad/s], positive CCW")
+    ap.add_argument("--profile", type=car_types.profile, default="sim",
+                    help="vehicle profile: sim (tau_max 0.8), hardware (1.2) or a profile file (.toml)")
+    ap.add_argument("--param", type=car_types.field_assignment, action="append", default=[], metavar="NAME=VALUE",
                     help=f"change one physical field of the profile (repeatable); NAME one of {field_names()}")
     ap.add_argument("--json", action="store_true", help="print one JSON object (SI units)")
     a = ap.parse_args(argv)
-    for name, v in (("--u", a.u), ("--beta-deg", a.beta_deg), ("--r", a.r)):
-        if not math.isfinite(v):
-            ap.error(f"{name} {v}: must be finite")
-    try:
-        p = with_overrides(resolve(a.profile), parse_assignments(a.param))
-    except (ParamError, ProfileError) as exc:
-        ap.error(str(exc))
+    p = with_overrides(a.profile, dict(a.param))  # both checked at parse time (params.FIELDS)
     try:
         e = solve(a.u, math.radians(a.beta_deg), a.r, p)
     except (InfeasibleEquilibrium, ValueError) as exc:

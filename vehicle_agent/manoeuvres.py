@@ -35,9 +35,12 @@ def load_params_file(path: str | Path | None = None) -> dict[str, Any]:
     p = Path(path) if path else DEFAULT_PARAMS_FILE
     try:
         with open(p, "rb") as f:
-            return tomllib.load(f)
+            doc = tomllib.load(f)
     except (OSError, tomllib.TOMLDecodeError) as e:
         raise ParamsError(f"cannot read controller parameters {p}: {e}") from None
+    from .config_check import check_controller_config
+
+    return dict(check_controller_config(doc, str(p)))  # a bad value stops start-up, not a drift
 
 
 def _build(cls, d: dict, where: str):
