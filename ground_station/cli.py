@@ -24,8 +24,9 @@ EXIT_CONFIG = 78
 EXIT_CODES = """exit status:
   0   recording finished cleanly / command accepted / report printed
   1   command rejected by the agent / runtime failure (cannot open the session or the output file,
-      report on a log without HIL truth)
-  2   usage error (bad flag or value)
+      report on a log without HIL truth; an internal error: one line, the traceback in a crash file
+      or on stderr with --debug)
+  2   usage error (bad flag or value, checked before anything starts)
   3   cmd: no reply (no agent, or it did not answer within --timeout)
   78  unusable Zenoh config file (--config)"""
 
@@ -65,9 +66,9 @@ def _add_zenoh_opts(p: argparse.ArgumentParser, suppress: bool) -> None:
     d = (lambda v: argparse.SUPPRESS) if suppress else (lambda v: v)
     p.add_argument("--config", metavar="FILE", default=d(None),
                    help="Zenoh JSON5 config (deploy/zenoh/ground-station.json5); the flags below override it")
-    p.add_argument("--connect", metavar="ENDPOINT", action="append", default=d([]),
+    p.add_argument("--connect", metavar="ENDPOINT", type=at.zenoh_endpoint, action="append", default=d([]),
                    help="endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)")
-    p.add_argument("--listen", metavar="ENDPOINT", action="append", default=d([]),
+    p.add_argument("--listen", metavar="ENDPOINT", type=at.zenoh_endpoint, action="append", default=d([]),
                    help="endpoint to listen on (repeatable; default: none)")
     p.add_argument("--mode", choices=("peer", "client"), default=d(None),
                    help="Zenoh mode (default: the config file's, else peer)")

@@ -233,9 +233,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="slow the clock, in (0, 1] (e.g. 0.1 under emulation; default 1)")
     p.add_argument("--duration", type=at.positive_float, default=None, help="stop after this many (scaled) seconds")
     p.add_argument("--out", type=at.output_file, default=None, help="write truth to this MCAP file")
-    p.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT",
+    p.add_argument("--zenoh-connect", type=at.zenoh_endpoint, action="append", default=[], metavar="ENDPOINT",
                    help="publish truth on hil/<vid>/truth via this Zenoh endpoint (repeatable)")
-    p.add_argument("--zenoh-listen", action="append", default=[], metavar="ENDPOINT",
+    p.add_argument("--zenoh-listen", type=at.zenoh_endpoint, action="append", default=[], metavar="ENDPOINT",
                    help="listen for Zenoh peers on this endpoint (repeatable)")
     p.set_defaults(func=cmd_plant)
 

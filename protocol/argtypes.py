@@ -149,6 +149,32 @@ def vehicle_or_all(text: str) -> str:
     return text if text == "*" else vehicle_id(text)
 
 
+ZENOH_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream", "unixpipe", "serial", "vsock")
+_IP_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws")
+
+
+def zenoh_endpoint(text: str) -> str:
+    """A Zenoh endpoint <protocol>/<address>[?metadata][#config]; IP ones need host:port with a port <= 65535."""
+    allowed = "expected a Zenoh endpoint <protocol>/<address>, e.g. tcp/127.0.0.1:7447"
+    proto, sep, rest = text.partition("/")
+    addr = rest.split("?", 1)[0].split("#", 1)[0]
+    if not sep or proto not in ZENOH_PROTOCOLS or not addr or any(c.isspace() for c in text):
+        raise _bad(text, allowed)
+    if proto in _IP_PROTOCOLS:
+        host, colon, port = addr.rpartition(":")
+        if not colon or not host or not port.isdigit() or int(port) > 65535:
+            raise _bad(text, allowed)
+    import json
+
+    import zenoh
+
+    try:  # and Zenoh's own parser, so what passes here passes the session's config
+        zenoh.Config().insert_json5("listen/endpoints", json.dumps([text]))
+    except Exception:  # noqa: BLE001 - zenoh raises its own ZError
+        raise _bad(text, allowed) from None
+    return text
+
+
 def _writable_dir(d: str, text: str, what: str) -> None:
     if not os.path.isdir(d):
         raise argparse.ArgumentTypeError(f"invalid value {text!r}: {what} {d!r} does not exist")

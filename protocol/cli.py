@@ -61,8 +61,10 @@ def add_debug_flag(p: argparse.ArgumentParser) -> None:
 def _crash_file(prog: str, text: str) -> Optional[str]:
     """Write the traceback to <crash dir>/<prog>-crash-<time>-<pid>.txt; None if even that fails."""
     d = os.environ.get(CRASH_DIR_ENV) or tempfile.gettempdir()
-    path = os.path.join(d, f"{prog.replace(' ', '_')}-crash-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}.txt")
+    name = prog.replace(" ", "_").replace("/", "_")
+    path = os.path.join(d, f"{name}-crash-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}.txt")
     try:
+        os.makedirs(d, exist_ok=True)
         with open(path, "w") as f:
             f.write(text)
     except OSError:
@@ -78,7 +80,10 @@ def report_crash(prog: str, exc: BaseException, debug: bool, where: str = "") ->
     if debug or path is None:
         sys.stderr.write(tb)
     hint = f"traceback in {path}" if path else "traceback above"
-    sys.stderr.write(f"{prog}: internal error{where}: {what} ({hint}; please report it)\n")
+    if isinstance(exc, OSError):  # the machine's fault (disk full, device gone), not a bug to report
+        sys.stderr.write(f"{prog}: failed{where}: {what} ({hint})\n")
+    else:
+        sys.stderr.write(f"{prog}: internal error{where}: {what} ({hint}; please report it)\n")
     sys.stderr.flush()
 
 

@@ -19,10 +19,10 @@ EXIT_CODES = """exit status:
   0   stopped cleanly (SIGINT/SIGTERM or --duration), axes idle
   1   the CAN device is missing or unusable (systemd retries: it may appear later), or a runtime failure
       (one line here; the traceback in a crash file, or on stderr with --debug)
-  2   usage error: a bad flag or value, e.g. --control-hz 0, --vehicle a/b, --profile nope, --log in a
-      missing folder (nothing was started)
-  78  a config file is missing or has a bad value: --config (Zenoh JSON5, or a bad --listen/--connect
-      endpoint), --controller-params, --safety-limits (checked before the CAN bus is opened)
+  2   usage error: a bad flag or value, e.g. --control-hz 0, --vehicle a/b, --listen bogus, --profile nope
+      (or a profile file with a bad value), --log in a missing folder (nothing was started)
+  78  a config file is missing or has a bad value: --config (Zenoh JSON5), --controller-params,
+      --safety-limits (all loaded before the CAN bus is opened)
 deploy/systemd/vehicle-agent.service does not restart on 2 or 78 (RestartPreventExitStatus)."""
 
 
@@ -43,9 +43,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--vehicle", type=at.vehicle_id, default="car0",
                     help="vehicle id used in every Zenoh key (default car0)")
     ap.add_argument("--config", default=None, help="Zenoh JSON5 config file (deploy/zenoh/agent.json5)")
-    ap.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+    ap.add_argument("--listen", type=at.zenoh_endpoint, action="append", default=[], metavar="ENDPOINT",
                     help="Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable; overrides --config)")
-    ap.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+    ap.add_argument("--connect", type=at.zenoh_endpoint, action="append", default=[], metavar="ENDPOINT",
                     help="Zenoh endpoint to connect to (repeatable; overrides --config)")
     ap.add_argument("--profile", type=car_types.profile, default="sim", metavar="NAME|FILE.toml",
                     help="vehicle profile: sim (tau_max 0.8 N m), hardware (1.2 N m) or a profile file (hil fit --out)")

@@ -69,13 +69,15 @@ def problems(doc: Mapping[str, Any]) -> list[str]:
 
     def walk(table: Mapping[str, Any], where: str, rules: Mapping[str, Any]) -> None:
         for k, v in table.items():
-            name = f"{where}.{k}" if where else k
             rule = rules.get(k)
             if isinstance(v, Mapping):
-                walk(v, name, rule if isinstance(rule, Mapping) else SUBTABLES.get(k, {}))
+                walk(v, f"{where}.{k}" if where else k, rule if isinstance(rule, Mapping) else SUBTABLES.get(k, {}))
                 continue
             if callable(rule):
                 why = rule(v)
+            elif rules is MANOEUVRE:  # plan() reads named keys only: an unknown one (a typo) would be ignored
+                out.append(f"[{where}] unknown key {k!r}; known: {', '.join([*MANOEUVRE, *SUBTABLES])}")
+                continue
             elif _number(v):
                 why = _finite(v)  # a key this module does not know: still no nan / inf
             elif isinstance(v, (list, tuple)):
