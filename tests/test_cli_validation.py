@@ -424,3 +424,77 @@ def test_argtypes_accept_the_good_values():
     assert at.vehicle_id("car-7.b_2") == "car-7.b_2" and at.vehicle_or_all("*") == "*"
     assert at.zenoh_endpoint("tcp/127.0.0.1:7447") and at.zenoh_endpoint("udp/[::1]:7447")
     assert at.output_file_or_off("off") == "off" and at.output_file(os.path.join(os.getcwd(), "new.mcap"))
+
+
+# --- generated argument lists for hil run / hil sim ------------------------------------------------------------
+
+from hypothesis import HealthCheck, given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+_RUNNER_OPTS = {"--seed": "seed", "--out": "out", "--vehicle": "vehicle", "--control-hz": "rate", **CAR}
+GOOD = {
+    "--seed": st.integers(0, 2**63 - 1).map(str),
+    "--control-hz": st.sampled_from([str(d) for d in at.divisors(at.PLANT_HZ) if d >= at.CONTROL_HZ_MIN]),
+    "--vehicle": st.from_regex(r"[A-Za-z0-9_][A-Za-z0-9_.\-]{0,30}", fullmatch=True),
+    "--out": st.sampled_from(["x.mcap", "folder/y.mcap", "{dir}/z.mcap"]),
+    "--plant-mu": st.floats(1e-6, 3.0).map(repr),
+    "--plant-calpha": st.floats(1.0, 1e6).map(repr),
+    "--plant": st.sampled_from(["mu=0.8", "m=7.5", "C_alpha=40", "T_m=0.05", "tau_max=1.2"]),
+    "--profile": st.sampled_from(["sim", "hardware"]),
+    "--imu-latency-ms": st.floats(0.0, 1000.0).map(repr),
+}
+
+
+@st.composite
+def runner_argv(draw):
+    """(argv, index of the first bad option or None) for hil sim / hil run."""
+    sub = draw(st.sampled_from(["sim", "run"]))
+    opts = dict(_RUNNER_OPTS, **({"--imu-latency-ms": "latency"} if sub == "run" else {}))
+    chosen = draw(st.lists(st.sampled_from(sorted(opts)), unique=True, max_size=len(opts)))
+    argv, first_bad = [sub, draw(st.sampled_from(["circle", "figure-eight"]))], None
+    for opt in chosen:
+        bad = draw(st.booleans())
+        value = draw(st.sampled_from(BAD[opts[opt]]) if bad else GOOD[opt])
+        if bad and first_bad is None:
+            first_bad = opt
+        argv += [opt, value]
+    if draw(st.booleans()):
+        argv.append("--quiet")
+    return argv, first_bad
+
+
+def _must_not_run(a):
+    pytest.fail(f"a bad argument list got past validation: {a}")
+
+
+@settings(max_examples=50, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(case=runner_argv())
+def test_generated_runner_arguments(case, workdir, capsys, monkeypatch):
+    """A list with a bad value: exit 2, one line naming the first bad option, nothing written. A good one: the
+    parsed values are what the runners can use (not run: a full manoeuvre per example is minutes)."""
+    from vehicle_agent.params import FIELDS
+
+    monkeypatch.setattr(hil_cli, "cmd_sim", _must_not_run)
+    monkeypatch.setattr(hil_cli, "cmd_run", _must_not_run)
+    argv, first_bad = case
+    argv = [_fill(v, workdir) for v in argv]
+    capsys.readouterr()
+    before = _listing(workdir)
+    if first_bad is not None:
+        with pytest.raises(SystemExit) as e:
+            hil_cli.main(argv)
+        out, err = capsys.readouterr()
+        assert e.value.code == 2 and out == ""
+        assert f"argument {first_bad}:" in _one_usage_line(err), (argv, err)
+    else:
+        a = hil_cli.build_parser().parse_args(argv)
+        assert at.PLANT_HZ % a.control_hz == 0 and at.CONTROL_HZ_MIN <= a.control_hz <= at.PLANT_HZ
+        assert isinstance(a.seed, int) and a.seed >= 0
+        assert at.vehicle_id(a.vehicle) == a.vehicle
+        assert os.path.isdir(os.path.dirname(os.path.abspath(a.out)))
+        for k, v in hil_cli.plant_overrides(a).items():
+            assert FIELDS[k].check(k, v) == v
+        if a.cmd == "run":
+            assert 0.0 <= a.imu_latency_ms <= hil_cli.IMU_LATENCY_MAX_MS
+        assert capsys.readouterr().err == ""
+    assert _listing(workdir) == before
