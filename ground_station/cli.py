@@ -202,6 +202,10 @@ def cmd_record(a: argparse.Namespace) -> int:
           f"lost {summary['lost_total']} (seq gaps), dropped here {summary['gs_dropped_total']}, "
           f"undecodable {sum(summary['undecodable'].values())}", flush=True)
     print(sink.seq.format(summary["gs_dropped"]), flush=True)
+    if summary.get("write_errors"):  # e.g. the disk filled up: the file holds what was written before
+        print(f"ground-station: {summary['write_errors']} writes to {path} failed (first error above); the file is "
+              f"readable up to the first failure", file=sys.stderr, flush=True)
+        return EXIT_FAIL
     if path != "off":
         print(f"ground-station: wrote {path}", flush=True)
     return EXIT_OK

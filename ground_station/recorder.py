@@ -252,6 +252,7 @@ class LogSink:
             "unknown_topics": dict(self.stats.unknown),
             "written": self.stats.written,
             "derived": self.stats.derived,
+            "write_errors": self.stats.write_errors,
             **extra,
         }
         gs_drops = extra.get("gs_dropped", {})

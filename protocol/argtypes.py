@@ -52,64 +52,39 @@ def _int(text: str, allowed: str) -> int:
         raise _bad(text, f"not a whole number; {allowed}") from None
 
 
-def finite_float(text: str) -> float:
-    """Any finite number (no nan, no inf)."""
-    return _float(text, "expected a finite number")
+def _checked(parse: Callable[[str, str], float], ok: Callable[[float], bool], allowed: str, name: str) -> Type:
+    """An argparse type: parse the text (a number, finite), then ok(value), else 'invalid value ...: allowed'."""
+    def conv(text: str):
+        v = parse(text, allowed)
+        if not ok(v):
+            raise _bad(text, allowed)
+        return v
+
+    conv.__name__ = name  # argparse names the type in some messages
+    return conv
 
 
-def positive_float(text: str) -> float:
-    """A finite number > 0 (durations, time scales, rates given as floats)."""
-    allowed = "expected a finite number > 0"
-    v = _float(text, allowed)
-    if not v > 0:
-        raise _bad(text, allowed)
-    return v
-
-
-def nonneg_float(text: str) -> float:
-    """A finite number >= 0 (latencies, windows, intervals where 0 means 'none')."""
-    allowed = "expected a finite number >= 0"
-    v = _float(text, allowed)
-    if v < 0:
-        raise _bad(text, allowed)
-    return v
+finite_float = _checked(_float, lambda v: True, "expected a finite number", "finite_float")
+"""Any finite number (no nan, no inf)."""
+positive_float = _checked(_float, lambda v: v > 0, "expected a finite number > 0", "positive_float")
+"""Durations, time-outs, speeds, grid steps."""
+nonneg_float = _checked(_float, lambda v: v >= 0, "expected a finite number >= 0", "nonneg_float")
+"""Latencies, windows, intervals where 0 means 'none'."""
+positive_int = _checked(_int, lambda v: v >= 1, "expected a whole number >= 1", "positive_int")
+"""Counts, queue sizes."""
+seed = _checked(_int, lambda v: 0 <= v <= SEED_MAX, "expected a whole number in [0, 2**63 - 1]", "seed")
+"""A noise seed (numpy's SeedSequence refuses negatives)."""
 
 
 def float_range(lo: float, hi: float, unit: str = "", lo_open: bool = False) -> Type:
     """A finite number in [lo, hi] ((lo, hi] with lo_open): for values with a physical ceiling."""
     u = f" {unit}" if unit else ""
     allowed = f"expected a number in {'(' if lo_open else '['}{lo:g}, {hi:g}]{u}"
-
-    def conv(text: str) -> float:
-        v = _float(text, allowed)
-        if v > hi or v < lo or (lo_open and v == lo):
-            raise _bad(text, allowed)
-        return v
-
-    conv.__name__ = "float_range"
-    return conv
+    return _checked(_float, lambda v: (lo < v if lo_open else lo <= v) and v <= hi, allowed, "float_range")
 
 
 time_scale = float_range(0.0, 1.0, lo_open=True)
 """--time-scale of the real-time programs: the clock may run slower than real time (emulation), never faster."""
-
-
-def positive_int(text: str) -> int:
-    """A whole number >= 1 (counts, queue sizes)."""
-    allowed = "expected a whole number >= 1"
-    v = _int(text, allowed)
-    if v < 1:
-        raise _bad(text, allowed)
-    return v
-
-
-def seed(text: str) -> int:
-    """A noise seed: a whole number in [0, 2**63 - 1] (numpy's SeedSequence refuses negatives)."""
-    allowed = "expected a whole number in [0, 2**63 - 1]"
-    v = _int(text, allowed)
-    if not 0 <= v <= SEED_MAX:
-        raise _bad(text, allowed)
-    return v
 
 
 def divisors(n: int) -> list[int]:
@@ -120,15 +95,7 @@ def rate_dividing(base_hz: int = PLANT_HZ, min_hz: int = 1) -> Type:
     """A rate in whole Hz in [min_hz, base_hz] that divides base_hz (so each period is whole plant steps)."""
     ok = [d for d in divisors(base_hz) if d >= min_hz]
     allowed = f"expected a rate in Hz that divides the plant's {base_hz} Hz: one of {', '.join(map(str, ok))}"
-
-    def conv(text: str) -> int:
-        v = _int(text, allowed)
-        if v not in ok:
-            raise _bad(text, allowed)
-        return v
-
-    conv.__name__ = "rate"
-    return conv
+    return _checked(_int, lambda v: v in ok, allowed, "rate")
 
 
 CONTROL_HZ_MIN = 10  # below it the runs' arm (0.6 s) and start (0.8 s) fall on one period or none, and nothing flies

@@ -362,6 +362,18 @@ def test_ground_station_crash_is_one_line_exit_1_and_the_recording_is_finished(w
     assert summarize(str(rec)).finished
 
 
+def test_ground_station_disk_full_is_one_line_exit_1_and_the_recording_is_readable(workdir, capsys, monkeypatch):
+    _full_disk_after(monkeypatch, 3000)  # room for the header and the first records, not for the summary
+    rec = workdir / "full.mcap"
+    rc = gs_cli.main(["--record", str(rec), "--duration", "0.3", "--no-heartbeat"])
+    err = capsys.readouterr().err
+    assert rc == 1 and "No space left" in _runtime_failure(err, "ground-station")
+    monkeypatch.undo()
+    with pytest.warns(Warning, match="no messages lost"):
+        msgs = list(read_messages(str(rec)))
+    assert msgs  # the recording's own events up to the failure
+
+
 def test_guarded_worker_thread_crash_and_interrupt(tmp_path, capsys, monkeypatch):
     monkeypatch.setenv(pcli.CRASH_DIR_ENV, str(tmp_path))
 
