@@ -94,11 +94,7 @@ def add_car_args(p: argparse.ArgumentParser) -> None:
 def cmd_run(a) -> int:
     from .can_lockstep import LockstepRun, RunConfig
 
-    try:
-        faults = [_parse_fault(f) for f in a.fault]
-    except ValueError as e:
-        print(f"hil run: {e}", file=sys.stderr)
-        return 2
+    faults = a.fault  # hil.faults.Fault list, parsed by _parse_fault at parse time
     rc = RunConfig(scenario=a.scenario, seed=a.seed, vehicle_id=a.vehicle, control_hz=a.control_hz, imu=a.imu,
                    imu_latency_s=a.imu_latency_ms * 1e-3, params=a.profile, plant_params=_plant_params(a),
                    estimator=a.estimator,
@@ -153,9 +149,13 @@ def cmd_demo(a) -> int:
 
 
 def _parse_fault(spec: str):
+    """argparse type of --fault KIND[:WHEEL]@T[+DURATION] (hil.faults.parse_fault's checks)."""
     from .faults import parse_fault
 
-    return parse_fault(spec)
+    try:
+        return parse_fault(spec)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -196,7 +196,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--estimator", choices=["ukf", "none"], default="ukf", help="agent's sideslip estimator")
     p.add_argument("--bus", choices=["lockstep", "virtual"], default="lockstep",
                    help="python-can interface: lockstep (no threads, fast) or virtual (python-can's)")
-    p.add_argument("--fault", action="append", default=[], metavar="KIND[:WHEEL]@T[+DURATION]",
+    p.add_argument("--fault", type=_parse_fault, action="append", default=[], metavar="KIND[:WHEEL]@T[+DURATION]",
                    help="inject a fault at T seconds, for DURATION (default: to the end; repeatable): link-loss, "
                    "imu-stale, imu-garbage, motor-error:<wheel>, motor-heartbeat-loss:<wheel>, can-fuzz, "
                    "agent-stall, estop-zenoh, estop-can (project e-stop frame) or estop-can:<wheel> (ODrive "

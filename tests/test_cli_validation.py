@@ -56,6 +56,8 @@ BAD: dict[str, list[str]] = {
     "calpha": ["nan", "-5", "0", "inf", "x"],
     "assign": ["mu=", "x=1", "mu", "mu=nan", "m=-1", "C_alpha=inf"],
     "profile": ["nope", "/nonexistent/car.toml", "{badprofile}"],
+    "fault": ["melt@3", "link-loss@nan", "link-loss@-1", "link-loss@inf", "link-loss@3+0", "motor-error:XX@3",
+              "link-loss"],
 }
 CAR = {"--plant-mu": "mu", "--plant-calpha": "calpha", "--plant": "assign", "--profile": "profile"}
 
@@ -64,7 +66,7 @@ SUBCOMMANDS: list[tuple[str, list[str], dict[str, str]]] = [
     ("hil", ["sim", "circle"], {"--seed": "seed", "--out": "out", "--vehicle": "vehicle", "--control-hz": "rate",
                                 **CAR}),
     ("hil", ["run", "circle"], {"--seed": "seed", "--out": "out", "--vehicle": "vehicle", "--control-hz": "rate",
-                                "--imu-latency-ms": "latency", **CAR}),
+                                "--imu-latency-ms": "latency", "--fault": "fault", **CAR}),
     ("hil", ["demo"], {"--duration": "pos", "--out": "outdir", "--seed": "seed", "--hold": "pos", **CAR}),
     ("hil", ["plant", "--can", "virtual:x"], {"--vehicle": "vehicle", "--seed": "seed", "--time-scale": "time_scale",
                                               "--duration": "pos", "--out": "out", "--zenoh-connect": "endpoint",
@@ -137,6 +139,30 @@ def test_bad_value_is_one_line_and_exit_2(prog, pre, opt, bad, workdir, capsys):
     assert not (workdir.parent / "crash").exists()
 
 
+_GOLDEN = str(Path(__file__).parent / "data" / "circle.mcap")
+
+
+@pytest.mark.parametrize("prog,argv,needle", [
+    ("ground-station", ["cmd", "arm", "--arg", "novalue"], "novalue"),
+    ("hil", ["faults", "--only", "bogus"], "bogus"),
+    ("hil", ["replay", _GOLDEN, "--mode", "agent", "--plan-override", "hold_s=nan"], "--plan-override"),
+    ("hil", ["replay", _GOLDEN, "--mode", "agent", "--tol", "r"], "--tol"),
+    ("hil", ["replay", _GOLDEN, "--mode", "agent", "--command", "arm@-1"], "--command"),
+])
+def test_values_checked_after_parsing_are_exit_2_too(prog, argv, needle, workdir, capsys):
+    """Free-form values (K=V lists, row names) are checked by their command, before it does any work."""
+    before = _listing(workdir)
+    try:
+        rc = MAINS[prog](argv)
+    except SystemExit as e:
+        rc = e.code
+    out, err = capsys.readouterr()
+    assert rc == 2, err
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert len(lines) == 1 and needle in lines[0] and "Traceback" not in err, err
+    assert _listing(workdir) == before
+
+
 def test_every_option_with_a_value_is_in_the_table():
     """A new flag that takes a value must join the table above (or be a choice/flag argparse checks itself)."""
     import argparse
@@ -144,7 +170,7 @@ def test_every_option_with_a_value_is_in_the_table():
     covered = {(prog, tuple(x for x in pre[:1] if not x.startswith("-"))): set(opts) for prog, pre, opts in SUBCOMMANDS}
     parsers = {"hil": hil_cli.build_parser(), "ground-station": gs_cli.build_parser(),
                "vehicle-agent": va_cli.build_parser()}
-    free_text = {"--can", "--fault", "--arg", "--only", "--set", "--plan-override", "--tol", "--command",
+    free_text = {"--can", "--arg", "--only", "--set", "--plan-override", "--tol", "--command",
                  "--config", "--controller-params", "--safety-limits"}  # checked by their own parsers / loaders
     missing = []
     for prog, ap in parsers.items():
@@ -235,9 +261,8 @@ def test_shipped_config_files_pass_the_checks():
 
 
 def test_hil_replay_refuses_a_bad_controller_file_with_exit_2(workdir, capsys):
-    log = Path(__file__).parent / "data" / "circle.mcap"
     bad = _controller_file(workdir, "hold_s = 20.0", "hold_s = -8")
-    rc = hil_cli.main(["replay", str(log), "--mode", "agent", "--controller-file", bad])
+    rc = hil_cli.main(["replay", _GOLDEN, "--mode", "agent", "--controller-file", bad])
     err = capsys.readouterr().err
     assert rc == 2 and "hold_s = -8" in err and len(err.strip().splitlines()) == 1, err
 
