@@ -201,7 +201,8 @@ def test_cli_build_info_query(tmp_path, capsys):
         assert e.out == "" and e.err.startswith("error: ") and e.err.count("\n") == 1, (argv, e)
     for argv in (["build", "--r", "2.8", "--out", str(out), "--u-step", "0.3"],  # bad flags: usage, exit 2
                  ["build", "--r", "-2.8", "--out", str(out)],
-                 ["build", "--r", "2.8", "--out", str(out), "--seed-u", "2.0"]):
+                 ["build", "--r", "2.8", "--out", str(out), "--seed-u", "2.0"],
+                 ["build", "--r", "2.8", "--out", str(out), "--u-step", "1e-9"]):  # 1e9 nodes: refused, not built
         with pytest.raises(SystemExit) as ex:
             eqmap.main(argv)
         e = capsys.readouterr()

@@ -375,6 +375,9 @@ def _grid(lo: float, hi: float, step: float) -> np.ndarray:
     return np.linspace(lo, hi, n + 1)
 
 
+MAX_CLI_NODES = 100_000  # ~60x the shipped map (21 x 81); each node is a solve
+
+
 def _parser() -> argparse.ArgumentParser:
     from protocol import argtypes as at
     from protocol.cli import OneLineParser
@@ -431,6 +434,9 @@ def _main(argv: list[str]) -> int:
     if a.cmd == "build":  # flag combinations are usage errors too: exit 2 before any solving
         if (a.seed_u is None) != (a.seed_beta_deg is None):
             ap.error("give both --seed-u and --seed-beta-deg, or neither")
+        nodes = (abs(a.u_max - a.u_min) / a.u_step + 1) * (abs(a.beta_max_deg - a.beta_min_deg) / a.beta_step_deg + 1)
+        if nodes > MAX_CLI_NODES:  # before _grid allocates it: --u-step 1e-9 would take the machine down
+            ap.error(f"grid: {nodes:.3g} nodes; at most {MAX_CLI_NODES} (a larger --u-step / --beta-step-deg)")
         try:
             ug = _grid(a.u_min, a.u_max, a.u_step)
             bg = np.radians(_grid(a.beta_min_deg, a.beta_max_deg, a.beta_step_deg))
