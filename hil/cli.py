@@ -9,7 +9,7 @@ from protocol.cli import OneLineParser, add_debug_flag, guarded
 from vehicle_agent import argtypes as car_types
 
 
-IMU_LATENCY_MAX_MS = 1000.0  # beyond a second every sample is stale (the supervisor's imu_timeout is 50 ms)
+IMU_LATENCY_MAX_MS = 1000.0  # a sanity ceiling: the whole pulse lasts 1.5 s; a latency past 1 s is a typo (s for ms)
 
 
 def _progress(t: float, total: float) -> None:

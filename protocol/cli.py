@@ -65,7 +65,7 @@ def _crash_file(prog: str, text: str) -> Optional[str]:
     path = os.path.join(d, f"{name}-crash-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}.txt")
     try:
         os.makedirs(d, exist_ok=True)
-        with open(path, "w") as f:
+        with open(path, "a") as f:  # a second crash in the same second (a worker, then main) is appended
             f.write(text)
     except OSError:
         return None
