@@ -179,7 +179,7 @@ install_can() {
 warm_kernels() {
     local cache=/var/lib/drift-hil/numba-cache
     run install -d -m 0750 -o "$SERVICE_USER" -g "$SERVICE_USER" /var/lib/drift-hil "$cache"
-    run runuser -u "$SERVICE_USER" -- env NUMBA_CACHE_DIR="$cache" "$VENV/bin/python" -m vehicle_agent.jit
+    run runuser -u "$SERVICE_USER" -- env NUMBA_CACHE_DIR="$cache" "$VENV/bin/python" -m vehicle_agent.warmup
 }
 
 install_units() {

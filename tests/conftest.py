@@ -10,6 +10,6 @@ def pytest_sessionstart(session):
     start-up timeouts must not pay that. Afterwards every process loads the
     cache written here (vehicle_agent/**/__pycache__) in ~0.2 s.
     """
-    from vehicle_agent.jit import warm_up
+    from vehicle_agent.warmup import warm_up
 
     warm_up()
