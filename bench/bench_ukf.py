@@ -44,7 +44,9 @@ from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter
 from _baseline import module_at
 from vehicle_agent import equilibrium, model
 from vehicle_agent.estimation import SideslipUKF, UkfMeasurement, UkfTuning
-from vehicle_agent.estimation import ukf as ukf_mod
+from vehicle_agent.estimation import ukf_filterpy
+from vehicle_agent.estimation.linalg import add_reduce
+from vehicle_agent.estimation.ukf_layout import DIM_Z, IBG, IBX, IBY, IR, IU
 from vehicle_agent.params import SIM
 
 DT = 0.005
@@ -98,7 +100,7 @@ class Trivial:
         self.kf.predict()
 
 
-class _NoRedrawKF(ukf_mod._BatchedUKF):
+class _NoRedrawKF(ukf_filterpy._BatchedUKF):
     """predict without filterpy's closing redraw: the update gets the propagated sigma points."""
 
     def predict(self, dt=None, UT=None, fx=None, **fx_args):
@@ -108,20 +110,17 @@ class _NoRedrawKF(ukf_mod._BatchedUKF):
         self.P_prior = self.P.copy()
 
 
-class SharedPropagationUKF(SideslipUKF):
-    """The 'shared euler' variant (see the module docstring); changes the estimates, bench only."""
+class _SharedModel(ukf_filterpy.SigmaModel):
+    """The batched model that hands the update the accelerations its last predict computed."""
 
-    def __init__(self, *a, **kw):
-        super().__init__(*a, **kw)
-        self.kf = _NoRedrawKF(dim_x=self.n, dim_z=ukf_mod.DIM_Z, dt=self.dt, hx=self._hx_batch,
-                              fx=self._fx_batch, points=self.kf.points_fn)
+    def __init__(self, *a):
+        super().__init__(*a)
         self._acc, self._acc_of = None, None
-        self.reset()
 
-    def _uvr_dot_rows(self, u, v, r, k, tau):
+    def uvr_dot_rows(self, u, v, r, k, tau):
         tau_n = np.broadcast_to(tau, (u.shape[0], 4)) if k is None else tau[None, :] / k[:, None]
-        F, _ = self._forces_rows(u, v, r, tau_n, 3)
-        D = ukf_mod._add_reduce(F, 2)
+        F, _ = self.forces_rows(u, v, r, tau_n, 3)
+        D = add_reduce(F, 2)
         D /= self._m_div
         if k is not None:
             D *= k
@@ -130,19 +129,30 @@ class SharedPropagationUKF(SideslipUKF):
         D[1] -= u * r
         return D
 
-    def _fx_batch(self, X, dt, tau, nsub):
-        X = super()._fx_batch(X, dt, tau, nsub)
+    def fx_batch(self, X, dt, tau, nsub):
+        X = super().fx_batch(X, dt, tau, nsub)
         self._acc_of = X                    # the sigma set those accelerations belong to
         return X
 
-    def _hx_batch(self, X, mask, tau):
+    def hx_batch(self, X, mask, tau):
         if X is not self._acc_of or not (mask[1] or mask[2]):
-            return super()._hx_batch(X, mask, tau)
-        Z = np.empty((X.shape[0], ukf_mod.DIM_Z))
-        Z[:, 0] = X[:, ukf_mod.IR] + X[:, ukf_mod.IBG]
-        Z[:, 1:3] = self._acc.T + X[:, ukf_mod.IBX:ukf_mod.IBY + 1]
-        Z[:, 3:] = (X[:, ukf_mod.IU][:, None] - X[:, ukf_mod.IR][:, None] * self._yi[None, :]) / self.p.Rw
+            return super().hx_batch(X, mask, tau)
+        Z = np.empty((X.shape[0], DIM_Z))
+        Z[:, 0] = X[:, IR] + X[:, IBG]
+        Z[:, 1:3] = self._acc.T + X[:, IBX:IBY + 1]
+        Z[:, 3:] = (X[:, IU][:, None] - X[:, IR][:, None] * self._yi[None, :]) / self.p.Rw
         return Z[:, mask]
+
+
+class SharedPropagationUKF(SideslipUKF):
+    """The 'shared euler' variant (see the module docstring); changes the estimates, bench only."""
+
+    def __init__(self, *a, **kw):
+        super().__init__(*a, **kw)
+        m = _SharedModel(self.pm, self.p, self.t, self.grip)
+        self.kf = _NoRedrawKF(dim_x=self.n, dim_z=DIM_Z, dt=self.dt, hx=m.hx_batch,
+                              fx=m.fx_batch, points=self.kf.points_fn)
+        self.reset()
 
 
 class Real:

@@ -23,23 +23,14 @@ torques and a_x (a purely kinematic route that does not need the tyre
 model). Why the biases are: wheel speeds fix u and, through the left/right
 difference, r; the torques fix sum Fx.
 
-The filter is filterpy's UnscentedKalmanFilter with MerweScaledSigmaPoints.
-`_BatchedUKF` only changes *where* fx and hx are evaluated: on the whole
-(2n+1, n) sigma matrix in one numpy call instead of once per point
-(filterpy 2.0.0 calls fx and hx in a Python loop, one sigma point at a time).
-`batched=False` keeps filterpy's stock per-point path for comparison.
-
-Speed without new numbers: the batched path evaluates the model and the
-filter algebra with exactly the numpy operations of the straightforward
-code (model.body_accel_batch, filterpy's predict/update/unscented
-transform), only with fewer calls: the tyre forces of all wheels and sigma
-points stacked into one array, the Euler step on the stacked (u, v, r)
-rows, the posterior's Cholesky factor reused by the next predict, numpy's
-LAPACK gufuncs called without np.linalg's wrappers. The results are
-bit-for-bit those of the plain form (a lockstep log does not change by a
-byte). Mind the memory order of the sigma matrices when touching this code:
-it selects the BLAS kernel of the transform's dot products, and with it the
-last bit of the result.
+Two backends run the same filter (`SideslipUKF(backend=...)`):
+"kernel" (ukf_kernel_filter.py on the numba kernels of ukf_kernel.py, the
+default) and "filterpy" (ukf_filterpy.py: filterpy's UnscentedKalmanFilter,
+batched over the sigma matrix or, with `batched=False`, filterpy's stock
+per-point loop; the reference, and the default without numba). They agree
+to rounding; the two filterpy paths bit for bit. This module owns what they
+share: the tuning, the process noise, the sub-step rule, the conditioning
+of the covariance, the flags, and the I/O types.
 
 Angles: no state is an angle, so no residual needs wrapping; beta =
 atan2(v, u) is reported in (-pi, pi] (a reversing car reads near +-pi).
@@ -54,20 +45,16 @@ from pathlib import Path
 from typing import Optional, Sequence
 
 import numpy as np
-from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter
-from filterpy.kalman import unscented_transform
 from numpy.linalg import LinAlgError
 from scipy.linalg import eigh
 
-from .. import model
-from . import ukf_kernel
 from ..jit import HAVE_NUMBA
 from ..params import SIM, VehicleParams
-
-IU, IV, IR, IBG, IBX, IBY, IK = range(7)
-STATE_NAMES = ("u", "v", "r", "b_gyro", "b_ax", "b_ay", "grip")
-MEAS_NAMES = ("gyro_r", "ax", "ay", "w_fl", "w_fr", "w_rl", "w_rr")
-DIM_Z = 7
+from . import ukf_filterpy
+from .linalg import chol_lower
+from .ukf_filterpy import _BatchedUKF, _VectorMerwePoints  # noqa: F401 - importable from here, as before the split
+from .ukf_kernel_filter import _KernelFilter
+from .ukf_layout import DIM_Z, IBG, IBX, IBY, IK, IR, IU, IV, MEAS_NAMES, STATE_NAMES  # noqa: F401
 
 FLAGS = (
     "gyro_missing", "accel_missing", "imu_missing", "wheels_partial", "wheels_missing",
@@ -261,241 +248,6 @@ class UkfEstimate:
     wheel_age: float = math.inf
 
 
-# ---------------------------------------------------------------- numpy kernels without their wrappers
-# np.linalg.cholesky / inv spend most of a 7x7 call in Python checks and
-# wrapping around one LAPACK gufunc. These call the same gufunc (so the
-# results are bit for bit the same); a failed call comes back NaN-filled and
-# is redone through numpy's public function, which raises its LinAlgError.
-try:
-    from numpy.linalg import _umath_linalg as _ula
-
-    _cholesky_lo, _inv_gufunc = _ula.cholesky_lo, _ula.inv
-except (ImportError, AttributeError):  # pragma: no cover - other numpy layouts
-    _cholesky_lo = _inv_gufunc = None
-try:
-    from numpy._core.umath import clip as _uclip  # what np.clip calls for float arrays
-except ImportError:  # pragma: no cover - numpy < 2
-    _uclip = np.clip
-
-_add_reduce = np.add.reduce  # what ndarray.sum calls
-
-
-def _chol_lower(M: np.ndarray) -> np.ndarray:
-    """np.linalg.cholesky(M) for a float64 (n, n) matrix."""
-    if _cholesky_lo is None:  # pragma: no cover
-        return np.linalg.cholesky(M)
-    with np.errstate(invalid="ignore", over="ignore", divide="ignore", under="ignore"):
-        L = _cholesky_lo(M, signature="d->d")
-    if L[-1, -1] != L[-1, -1]:  # failed (numpy fills the factor with NaN) or NaN input:
-        return np.linalg.cholesky(M)  # numpy's own LinAlgError / result
-    return L
-
-
-def _inv(M: np.ndarray) -> np.ndarray:
-    """np.linalg.inv(M) for a float64 (n, n) matrix."""
-    if _inv_gufunc is None:  # pragma: no cover
-        return np.linalg.inv(M)
-    with np.errstate(invalid="ignore", over="ignore", divide="ignore", under="ignore"):
-        A = _inv_gufunc(M, signature="d->d")
-    if A[0, 0] != A[0, 0]:  # singular (NaN-filled) or NaN input:
-        return np.linalg.inv(M)  # numpy's own LinAlgError / result
-    return A
-
-
-# ---------------------------------------------------------------- filterpy subclasses
-class _VectorMerwePoints(MerweScaledSigmaPoints):
-    """filterpy's Merwe points with the per-row Python loop replaced by one vstack.
-
-    Same points in the same order (X_0 = x, X_k = x + U_k, X_n+k = x - U_k).
-    The square root of the last covariance factored through `prime` is kept:
-    SideslipUKF checks the posterior's definiteness by factoring exactly the
-    matrix the next predict draws its sigma points from, so that predict
-    reuses the factor instead of computing it again.
-    """
-
-    def __init__(self, *a, **kw):
-        super().__init__(*a, **kw)
-        n = self.n
-        lambda_ = self.alpha ** 2 * (n + self.kappa) - n
-        self._scale = lambda_ + n       # the same float filterpy multiplies P by
-        self._key: Optional[bytes] = None
-        self._U: Optional[np.ndarray] = None
-
-    def prime(self, P: np.ndarray) -> np.ndarray:
-        """Strict square root of scale * P (LinAlgError if not positive definite), remembered for P."""
-        U = _chol_lower(self._scale * P).T
-        self._key, self._U = P.tobytes(), U
-        return U
-
-    def sigma_points(self, x, P):
-        n = self.n
-        x = np.asarray(x, dtype=float).reshape(n)
-        P = np.atleast_2d(P)
-        if self._key is not None and P.dtype == np.float64 and P.tobytes() == self._key:
-            U = self._U
-        else:
-            U = self.sqrt(self._scale * P)
-        # = np.vstack((x, x + U, x - U)) without vstack's Python layer. Keep concatenate: it also
-        # picks the result's memory order (Fortran here, U being a transposed factor), and that
-        # order decides the BLAS path of the unscented transform's dot products, i.e. their bits.
-        return np.concatenate((x[np.newaxis, :], x + U, x - U), axis=0)
-
-
-class _BatchedUKF(UnscentedKalmanFilter):
-    """filterpy's UKF with fx(sigmas, dt) and hx(sigmas) taking the whole (2n+1, n) sigma matrix.
-
-    The two Python loops over sigma points (compute_process_sigmas and the hx
-    loop in update) and the cross-variance loop are replaced; the sigma
-    points and weights are filterpy's, and predict, update and the unscented
-    transform are filterpy 2.0.0's, operation for operation (same numpy
-    calls on the same operands, so the same bits), with the per-call
-    overhead taken out: diag(Wc) built once, inv on the gufunc, the
-    measurement residual of the transform reused for the cross variance.
-    """
-
-    def __init__(self, *a, **kw):
-        super().__init__(*a, **kw)
-        self._diag_wc = np.diag(self.Wc)
-        self._wc_col = self.Wc[:, None]
-
-    def compute_process_sigmas(self, dt, fx=None, **fx_args):
-        if fx is None:
-            fx = self.fx
-        sigmas = self.points_fn.sigma_points(self.x, self.P)
-        self.sigmas_f = fx(sigmas, dt, **fx_args)
-
-    def cross_variance(self, x, z, sigmas_f, sigmas_h):
-        return ((sigmas_f - x) * self._wc_col).T @ (sigmas_h - z)
-
-    def _ut(self, sigmas, noise_cov):
-        """filterpy's unscented_transform (mean_fn None, residual np.subtract); also returns the residuals."""
-        x = np.dot(self.Wm, sigmas)
-        y = sigmas - x[np.newaxis, :]
-        P = np.dot(y.T, np.dot(self._diag_wc, y))
-        P += noise_cov
-        return x, P, y
-
-    def predict(self, dt=None, UT=None, fx=None, **fx_args):
-        if UT is not None or self.x_mean is not None or self.residual_x is not np.subtract:
-            return super().predict(dt, UT, fx, **fx_args)
-        if dt is None:
-            dt = self._dt
-        self.compute_process_sigmas(dt, fx, **fx_args)
-        self.x, self.P, _ = self._ut(self.sigmas_f, self.Q)
-        self.sigmas_f = self.points_fn.sigma_points(self.x, self.P)
-        self.x_prior = np.copy(self.x)
-        self.P_prior = np.copy(self.P)
-
-    def update(self, z, R=None, UT=None, hx=None, **hx_args):
-        # filterpy 2.0.0's update, with hx applied to all sigma points at once.
-        if z is None:
-            self.z = np.array([[None] * self._dim_z]).T
-            self.x_post = self.x.copy()
-            self.P_post = self.P.copy()
-            return
-        if hx is None:
-            hx = self.hx
-        if R is None:
-            R = self.R
-        elif np.isscalar(R):
-            R = np.eye(self._dim_z) * R
-        self.sigmas_h = np.atleast_2d(hx(self.sigmas_f, **hx_args))
-        if UT is None and self.z_mean is None and self.residual_z is np.subtract:
-            zp, self.S, dz = self._ut(self.sigmas_h, R)
-            # cross_variance(x, zp, sigmas_f, sigmas_h) with its sigmas_h - zp already at hand
-            Pxz = ((self.sigmas_f - self.x) * self._wc_col).T @ dz
-        else:
-            zp, self.S = (UT or unscented_transform)(self.sigmas_h, self.Wm, self.Wc, R, self.z_mean,
-                                                     self.residual_z)
-            Pxz = self.cross_variance(self.x, zp, self.sigmas_f, self.sigmas_h)
-        self.SI = _inv(self.S) if self.inv is np.linalg.inv else self.inv(self.S)
-        self.K = Pxz @ self.SI
-        self.y = self.residual_z(z, zp)
-        self.x = self.state_add(self.x, self.K @ self.y)
-        self.P = self.P - self.K @ self.S @ self.K.T
-        self.z = np.array(z, copy=True)
-        self.x_post = self.x.copy()
-        self.P_post = self.P.copy()
-        self._log_likelihood = None
-        self._likelihood = None
-        self._mahalanobis = None
-
-
-class _KernelFilter:
-    """The part of filterpy's UKF interface SideslipUKF uses, on the compiled kernel (ukf_kernel).
-
-    x, P, Q, y, SI and sigmas_f mean what they mean on filterpy's
-    UnscentedKalmanFilter; `points_fn` is the object itself (prime and
-    sigma_points, as on _VectorMerwePoints). The square root of the last
-    covariance given to prime() is remembered, as _VectorMerwePoints does, so
-    that the next predict draws its sigma points without factoring again.
-    """
-
-    def __init__(self, n: int, tuning: "UkfTuning", mc: np.ndarray, tc: np.ndarray, sqrt):
-        self.n = n
-        self.x = np.zeros(n)
-        self.P = np.eye(n)
-        self.Q = np.zeros((n, n))
-        self.y = np.zeros(0)
-        self.SI = np.zeros((0, 0))
-        self.sigmas_f = np.zeros((2 * n + 1, n))
-        self.Wm, self.Wc = ukf_kernel.merwe_weights(n, tuning.alpha, tuning.beta, tuning.kappa)
-        self._mc, self._tc = mc, tc
-        self._scale = float(tc[ukf_kernel.T_SCALE])
-        self._sqrt = sqrt               # SideslipUKF._sqrt: Cholesky, or the eigen repair (flags it)
-        self._U = np.zeros((n, n))
-        self._U_next = np.zeros((n, n))
-        self._key: Optional[bytes] = None
-        self.points_fn = self
-
-    def prime(self, P: np.ndarray) -> np.ndarray:
-        """Strict upper square root of scale * P (LinAlgError if not positive definite), remembered for P."""
-        P = np.ascontiguousarray(P, dtype=float)
-        if not ukf_kernel.chol_upper(P, self._scale, self._U):
-            self._key = None
-            raise LinAlgError("covariance is not positive definite")
-        self._key = P.tobytes()
-        return self._U
-
-    def _factor(self, P: np.ndarray) -> np.ndarray:
-        if self._key is not None and P.tobytes() == self._key:
-            return self._U
-        return np.ascontiguousarray(self._sqrt(self._scale * P))
-
-    def sigma_points(self, x: np.ndarray, P: np.ndarray) -> np.ndarray:
-        sig = np.empty((2 * self.n + 1, self.n))
-        ukf_kernel.sigma_points(np.ascontiguousarray(x, dtype=float), self._factor(P), sig)
-        return sig
-
-    def predict(self, dt: float, tau: np.ndarray, nsub: int) -> None:
-        """Process noise, sigma points, process model, unscented transform, sigma points of the prior."""
-        U = self._factor(self.P)
-        x, P = self.x.copy(), self.P.copy()
-        ok = ukf_kernel.predict(x, P, U, tau, dt, nsub, self._mc, self._tc, self.Wm, self.Wc,
-                                self.sigmas_f, self.Q, self._U_next)
-        self.x, self.P = x, P
-        if ok:
-            self._U, self._U_next = self._U_next, self._U
-            self._key = P.tobytes()
-        else:  # the prior lost definiteness: draw through _sqrt, which repairs and flags it
-            self._key = None
-            self.sigmas_f = self.sigma_points(x, P)
-
-    def update(self, z: np.ndarray, R: np.ndarray, mask: np.ndarray, tau: np.ndarray) -> float:
-        """Kalman update; returns the NIS. A non-positive-definite innovation covariance leaves x NaN (reset)."""
-        m = z.shape[0]
-        x, P = self.x.copy(), self.P.copy()
-        self.y = np.empty(m)
-        self.SI = np.empty((m, m))
-        nis = ukf_kernel.update(x, P, self.sigmas_f, np.ascontiguousarray(z, dtype=float), mask, R, tau,
-                                self._mc, self._tc, self.Wm, self.Wc, self.y, self.SI)
-        if nis != nis:
-            x[:] = math.nan  # _condition resets the filter and flags it
-        self.x, self.P = x, P
-        self._key = None
-        return nis
-
-
 # ---------------------------------------------------------------- the estimator
 _KERNEL_WARM = False  # set once per process by the first kernel-backed SideslipUKF
 
@@ -526,7 +278,6 @@ class SideslipUKF:
         self.grip = self.t.grip_enabled
         self.n = 7 if self.grip else 6
         t = self.t
-        self._xi = np.array([xy[0] for xy in params.wheel_xy])
         self._yi = np.array([xy[1] for xy in params.wheel_xy])
         self._yi_list = self._yi.tolist()
         self._Rdiag = np.array([t.r_gyro, t.r_accel_x, t.r_accel_y] + [t.r_wheel] * 4) ** 2
@@ -540,17 +291,11 @@ class SideslipUKF:
         self._bind_model()
         self._wheel_u_of = None
         self._sqrt_repaired = False
-        points = (_VectorMerwePoints if batched else MerweScaledSigmaPoints)(
-            self.n, alpha=t.alpha, beta=t.beta, kappa=t.kappa, sqrt_method=self._sqrt)
         if backend == "kernel":
-            self.kf = _KernelFilter(self.n, t, ukf_kernel.model_consts(self.pm, params),
-                                    ukf_kernel.tuning_consts(t, self.n), self._sqrt)
-        elif batched:
-            self.kf = _BatchedUKF(dim_x=self.n, dim_z=DIM_Z, dt=dt, hx=self._hx_batch,
-                                  fx=self._fx_batch, points=points)
+            self.kf = _KernelFilter(self.n, t, self.pm, params, self._sqrt)
         else:
-            self.kf = UnscentedKalmanFilter(dim_x=self.n, dim_z=DIM_Z, dt=dt, hx=self._hx_point,
-                                            fx=self._fx_point, points=points)
+            model = ukf_filterpy.SigmaModel(self.pm, params, t, self.grip)
+            self.kf = ukf_filterpy.make_filter(self.n, dt, t, model, self._sqrt, batched)
         self._spread = math.sqrt(self.n + t.alpha ** 2 * (self.n + t.kappa) - self.n)
         self._nsub = 1
         self.reset()
@@ -575,11 +320,9 @@ class SideslipUKF:
         p = self.pm
         fmax = p.mu * p.Fz
         self._m_fmax2 = fmax * fmax
-        self._m_fxlo, self._m_fxhi = -p.eta * fmax, p.eta * fmax
         self._m_fxmax = p.eta * fmax
         self._m_negca = -p.C_alpha
         self._m_wheels = tuple(p.wheel_xy)
-        self._m_div = np.array([[p.m], [p.m], [p.Iz]])  # divisors of the summed Fx, Fy, Mz rows
         # _substeps: the parameter-only factor of its Gershgorin bound
         self._lam_geom = 1.0 / p.m + max(p.lf, p.lr) ** 2 / p.Iz
 
@@ -617,7 +360,7 @@ class SideslipUKF:
         eigenvalues clipped at eig_floor, and cov_repaired is flagged.
         """
         try:
-            return _chol_lower(M).T
+            return chol_lower(M).T
         except LinAlgError:
             self._sqrt_repaired = True
             w, V = eigh(0.5 * (M + M.T), check_finite=False)
@@ -700,11 +443,10 @@ class SideslipUKF:
         kf = self.kf
         t = self.t
         if self.backend == "kernel":  # the same checks, compiled; only the rare repair stays here
-            st = ukf_kernel.condition(kf.x, kf.P, kf._U, kf._scale, t.max_abs_speed, t.max_abs_yaw, check_pd)
-            if st == ukf_kernel.COND_OK:
-                kf._key = kf.P.tobytes() if check_pd else kf._key
+            st = kf.condition(t.max_abs_speed, t.max_abs_yaw, check_pd)
+            if st == "ok":
                 return
-            if st == ukf_kernel.COND_RESET:
+            if st == "reset":
                 self._reset_keep_io(flags)
                 return
         P = 0.5 * (kf.P + kf.P.T)
@@ -714,7 +456,7 @@ class SideslipUKF:
                 or abs(x[IR]) > t.max_abs_yaw):
             self._reset_keep_io(flags)
             return
-        check = self.kf.points_fn.prime if (self.batched or self.backend == "kernel") else _chol_lower
+        check = self.kf.points_fn.prime if (self.batched or self.backend == "kernel") else chol_lower
         try:
             if check_pd:
                 check(P)
@@ -739,79 +481,6 @@ class SideslipUKF:
         self._imu_age, self._wheel_age = ages
         flags.add("reset")
 
-    # ------------------------------------------------------------ model (batched)
-    def _uvr_dot_batch(self, u, v, r, k, tau):
-        """(du, dv, dr, ax, ay) for N states; k is the grip scale (array) or None.
-
-        The reference form on model.body_accel_batch; the filter runs
-        _uvr_dot_rows, which gives the same bits with a third of the numpy calls.
-        """
-        N = u.shape[0]
-        if k is None:
-            return model.body_accel_batch(self.pm, u, v, r, np.broadcast_to(tau, (N, 4)))
-        du, dv, dr, ax, ay = model.body_accel_batch(self.pm, u, v, r, tau[None, :] / k[:, None])
-        ax = k * ax
-        ay = k * ay
-        return ax + v * r, ay - u * r, k * dr, ax, ay
-
-    def _forces_rows(self, u, v, r, tau, rows: int):
-        """model.tire_forces_batch into one (rows, N, 4) array [Fx, Fy, (Fy x_i - Fx y_i)], plus u - r y_i (N, 4).
-
-        Stacked so that one add.reduce and one divide give (ax, ay, dr)
-        before the grip scale; each element is computed by exactly the
-        ufuncs of model.tire_forces_batch / body_accel_batch, in their order.
-        """
-        p = self.pm
-        F = np.empty((rows, u.shape[0], 4))
-        u = u[:, None]
-        r = r[:, None]
-        ui = u - r * self._yi
-        vi = v[:, None] + r * self._xi
-        alpha = np.arctan2(vi, np.maximum(np.abs(ui), p.v_eps))
-        Fx = _uclip(tau / p.Rw, self._m_fxlo, self._m_fxhi, out=F[0])
-        cap = np.sqrt(np.maximum(self._m_fmax2 - Fx * Fx, 0.0))
-        Fy = _uclip(self._m_negca * alpha, -cap, cap, out=F[1])
-        if rows == 3:
-            np.subtract(Fy * self._xi, Fx * self._yi, out=F[2])
-        return F, ui
-
-    def _uvr_dot_rows(self, u, v, r, k, tau):
-        """(3, N) [du, dv, dr] of _uvr_dot_batch: same values, fewer numpy calls."""
-        tau_n = np.broadcast_to(tau, (u.shape[0], 4)) if k is None else tau[None, :] / k[:, None]
-        F, _ = self._forces_rows(u, v, r, tau_n, 3)
-        D = _add_reduce(F, 2)
-        D /= self._m_div              # [sum Fx / m, sum Fy / m, Mz / Iz]
-        if k is not None:
-            D *= k                    # [k ax, k ay, k dr]
-        D[0] += v * r                 # du = ax + v r
-        D[1] -= u * r                 # dv = ay - u r
-        return D
-
-    def _integrate(self, f, u, v, r, k, tau, dt: float, nsub: int):
-        """Integrate (u, v, r) over dt in nsub equal steps of the tuned scheme.
-
-        Works on floats and on arrays alike (only +, * on the stage values).
-        """
-        h = dt / nsub
-        scheme = self.t.scheme
-        for _ in range(nsub):
-            a1 = f(u, v, r, k, tau)
-            if scheme == "euler":
-                u, v, r = u + h * a1[0], v + h * a1[1], r + h * a1[2]
-            elif scheme == "rk2":   # Heun
-                a2 = f(u + h * a1[0], v + h * a1[1], r + h * a1[2], k, tau)
-                u = u + 0.5 * h * (a1[0] + a2[0])
-                v = v + 0.5 * h * (a1[1] + a2[1])
-                r = r + 0.5 * h * (a1[2] + a2[2])
-            else:                   # rk4
-                a2 = f(u + 0.5 * h * a1[0], v + 0.5 * h * a1[1], r + 0.5 * h * a1[2], k, tau)
-                a3 = f(u + 0.5 * h * a2[0], v + 0.5 * h * a2[1], r + 0.5 * h * a2[2], k, tau)
-                a4 = f(u + h * a3[0], v + h * a3[1], r + h * a3[2], k, tau)
-                u = u + h / 6.0 * (a1[0] + 2 * a2[0] + 2 * a3[0] + a4[0])
-                v = v + h / 6.0 * (a1[1] + 2 * a2[1] + 2 * a3[1] + a4[1])
-                r = r + h / 6.0 * (a1[2] + 2 * a2[2] + 2 * a3[2] + a4[2])
-        return u, v, r
-
     def _substeps(self, dt: float) -> int:
         """Number of integration steps over dt that keeps the scheme stable for every sigma point.
 
@@ -827,7 +496,7 @@ class SideslipUKF:
         this is one step per 5 ms; at a standstill a few.
         """
         if self.backend == "kernel":
-            return ukf_kernel.substeps(self.kf.x, self.kf.P, dt, self.kf._mc, self.kf._tc)
+            return self.kf.substeps(dt)
         t, p = self.t, self.pm
         x = self.kf.x.tolist()
         d = self.kf.P.diagonal().tolist()
@@ -845,72 +514,6 @@ class SideslipUKF:
         lam = 4.0 * k * p.C_alpha * self._lam_geom / s_min
         n = max(math.ceil(dt / t.max_substep - 1e-9), math.ceil(dt * lam / t.stiff_z - 1e-9), 1)
         return min(n, t.max_substeps)
-
-    def _fx_batch(self, X: np.ndarray, dt: float, tau: np.ndarray, nsub: int) -> np.ndarray:
-        X = np.array(X, dtype=float, copy=True)
-        k = np.minimum(np.maximum(X[:, IK], self.t.grip_min), self.t.grip_max) if self.grip else None
-        if self.t.scheme == "euler":
-            # _integrate's Euler loop on the stacked (u, v, r) rows: u + h du, v + h dv, r + h dr at once
-            h = dt / nsub
-            S = X[:, IU:IR + 1].T
-            for _ in range(nsub):
-                S = S + h * self._uvr_dot_rows(S[0], S[1], S[2], k, tau)
-            X[:, IU:IR + 1] = S.T
-        else:
-            X[:, IU], X[:, IV], X[:, IR] = self._integrate(
-                self._uvr_dot_rows, X[:, IU], X[:, IV], X[:, IR], k, tau, dt, nsub)
-        if self.grip:
-            X[:, IK] = 1.0 + (X[:, IK] - 1.0) * math.exp(-dt / self.t.grip_tau)
-        return X
-
-    def _hx_batch(self, X: np.ndarray, mask: np.ndarray, tau: np.ndarray) -> np.ndarray:
-        u, v, r = X[:, IU], X[:, IV], X[:, IR]
-        Z = np.empty((X.shape[0], DIM_Z))
-        Z[:, 0] = r + X[:, IBG]
-        if mask[1] or mask[2]:
-            k = np.minimum(np.maximum(X[:, IK], self.t.grip_min), self.t.grip_max) if self.grip else None
-            tau_n = np.broadcast_to(tau, (u.shape[0], 4)) if k is None else tau[None, :] / k[:, None]
-            F, ui = self._forces_rows(u, v, r, tau_n, 2)
-            A = _add_reduce(F, 2)
-            A /= self.pm.m            # [ax, ay] before the grip scale
-            if k is not None:
-                A *= k
-            Z[:, 1:3] = A.T + X[:, IBX:IBY + 1]
-            Z[:, 3:] = ui / self.p.Rw  # ui = u - r y_i, the wheel speeds' numerator
-        else:
-            Z[:, 3:] = (u[:, None] - r[:, None] * self._yi[None, :]) / self.p.Rw
-        return Z[:, mask]  # (its memory layout, F order, decides the BLAS path below: keep it)
-
-    # ------------------------------------------------------------ model (per point, filterpy stock path)
-    def _uvr_dot_point(self, u, v, r, k, tau):
-        if k is None:
-            return model.body_accel(self.pm, u, v, r, tau)
-        du, dv, dr, ax, ay = model.body_accel(self.pm, u, v, r, [t / k for t in tau])
-        ax *= k
-        ay *= k
-        return ax + v * r, ay - u * r, k * dr, ax, ay
-
-    def _fx_point(self, x: np.ndarray, dt: float, tau: np.ndarray, nsub: int) -> np.ndarray:
-        x = np.array(x, dtype=float, copy=True)
-        k = min(max(float(x[IK]), self.t.grip_min), self.t.grip_max) if self.grip else None
-        x[IU], x[IV], x[IR] = self._integrate(
-            self._uvr_dot_point, float(x[IU]), float(x[IV]), float(x[IR]), k,
-            [float(t) for t in tau], dt, nsub)
-        if self.grip:
-            x[IK] = 1.0 + (x[IK] - 1.0) * math.exp(-dt / self.t.grip_tau)
-        return x
-
-    def _hx_point(self, x: np.ndarray, mask: np.ndarray, tau: np.ndarray) -> np.ndarray:
-        u, v, r = float(x[IU]), float(x[IV]), float(x[IR])
-        z = np.empty(DIM_Z)
-        z[0] = r + x[IBG]
-        if mask[1] or mask[2]:
-            k = min(max(float(x[IK]), self.t.grip_min), self.t.grip_max) if self.grip else None
-            _, _, _, ax, ay = self._uvr_dot_point(u, v, r, k, [float(t) for t in tau])
-            z[1] = ax + x[IBX]
-            z[2] = ay + x[IBY]
-        z[3:] = (u - r * self._yi) / self.p.Rw
-        return z[mask]
 
     # ------------------------------------------------------------ public API
     def predict(self, tau_meas: Sequence[float], dt: float | None = None) -> None:
@@ -933,7 +536,7 @@ class SideslipUKF:
         self._tau = tau
         kf = self.kf
         if self.backend == "kernel":
-            finite = ukf_kernel.all_finite(kf.x, kf.P)
+            finite = kf.all_finite()
         else:
             finite = np.isfinite(kf.x).all() and np.isfinite(kf.P).all()
         if not finite:

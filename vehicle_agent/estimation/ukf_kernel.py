@@ -1,11 +1,11 @@
 """The sideslip UKF's numerics compiled with numba: one call per predict, one per update.
 
-SideslipUKF (ukf.py) keeps the orchestration (flags, the eigen repair of a
-covariance that lost definiteness, resets); this module is its arithmetic on
-plain float64 arrays: Merwe sigma points, the process model on every sigma
+SideslipUKF (ukf.py, through the adapter in ukf_kernel_filter.py) keeps the
+orchestration (flags, the eigen repair of a covariance that lost
+definiteness, resets); this module is its arithmetic on plain float64 arrays: Merwe sigma points, the process model on every sigma
 point (the filter's copy of the paper's model with the grip scale), the
 unscented transform, the measurement model and the Kalman update. It is the
-algorithm of filterpy's UnscentedKalmanFilter (which ukf.py still runs as the
+algorithm of filterpy's UnscentedKalmanFilter (which ukf_filterpy.py runs as the
 reference backend, `backend="filterpy"`), written as loops over n <= 7 states
 and 2n + 1 <= 15 sigma points; at this size numpy's per-call overhead is
 most of the cost, and the agent runs the filter every 5 ms.
@@ -24,9 +24,7 @@ import math
 import numpy as np
 
 from ..jit import njit
-
-IU, IV, IR, IBG, IBX, IBY, IK = range(7)
-DIM_Z = 7
+from .ukf_layout import DIM_Z, IBG, IBX, IBY, IK, IR, IU, IV
 
 # model_consts layout
 M_FMAX2, M_FXMAX, M_NEGCA, M_VEPS, M_RW, M_M, M_IZ = range(7)
