@@ -1,4 +1,4 @@
-"""ground_station: the laptop side of drift-hil (imports protocol only; hil lazily for `report`).
+"""ground_station: the laptop side of drift-hil (imports protocol only).
 
 Modules:
     cli         `ground-station` (record, cmd, report)
@@ -8,4 +8,7 @@ Modules:
     commands    one command as a Zenoh get, with exit codes
     seqtrack    lost-message accounting from seq gaps
     zconf       Zenoh config from file + flags (scouting and gossip always off)
+    report      the paper's table and plot for a logged HIL run (`ground-station report`, `hil report`)
+    metrics     the paper's error metrics over hold windows (pure: RunSeries in, dict out)
+    series      an MCAP log read back as a RunSeries (truth joined with the agent's state)
 """

@@ -14,6 +14,7 @@ from typing import Optional, Sequence
 from protocol import keys
 
 from . import commands as gc
+from .metrics import DEFAULT_WINDOW_S
 from .zconf import ConfigError, ConnectError, open_session
 
 EXIT_OK = 0
@@ -145,15 +146,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="command argument (repeatable); V is JSON if it parses (2.1, true, \"x\"), else a string")
     c.add_argument("--timeout", metavar="S", type=_positive_float, default=2.0,
                    help="how long to wait for the agent and its reply (default 2)")
-    rp = sub.add_parser("report", help="metrics table of a recorded HIL run (needs the hil package)",
+    rp = sub.add_parser("report", help="metrics table of a recorded HIL run",
                         epilog=EXIT_CODES, formatter_class=argparse.RawDescriptionHelpFormatter,
-                        description="The paper's error table (hil.report) for a recorded run: truth from "
+                        description="The paper's error table for a recorded run: truth from "
                                     "hil/<vid>/truth against the reference in drift/<vid>/telemetry/state, over the "
                                     "hold phases. Logs of the real car have no truth: use --summary for those.")
     rp.add_argument("log", metavar="LOG.mcap", help="an MCAP file written by ground-station or hil")
     rp.add_argument("--json", action="store_true", help="print the metrics as JSON")
     rp.add_argument("--window", metavar="S", type=_nonneg_float, default=None,
-                    help="seconds excluded after each hold starts (default: hil's)")
+                    help=f"seconds excluded after each hold starts (default {DEFAULT_WINDOW_S})")
     rp.add_argument("--plot", metavar="PNG", default=None, help="also write the paper-style plot")
     rp.add_argument("--vehicle", type=_vehicle(False), default=argparse.SUPPRESS,
                     help="vehicle to report (default: the only one in the log)")
@@ -284,12 +285,8 @@ def cmd_report(a: argparse.Namespace) -> int:
             print(f"ground-station report: {e}", file=sys.stderr)
             return EXIT_FAIL
         return EXIT_OK
-    try:
-        from hil.report import report  # lazily: ground_station itself depends on protocol only
-    except ImportError as e:
-        print(f"ground-station report: needs the hil package (part of drift-hil), which is not importable: {e}",
-              file=sys.stderr)
-        return EXIT_FAIL
+    from .report import report  # lazily: matplotlib and numpy only when reporting
+
     kw = {} if a.window is None else {"window_s": a.window}
     try:
         text, _ = report(a.log, as_json=a.json, plot_out=a.plot, vehicle_id=a.vehicle, **kw)
