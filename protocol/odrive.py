@@ -38,15 +38,22 @@ so a firmware that adds a state still delivers its heartbeat; use
 """
 from __future__ import annotations
 
-import math
 import struct
 from dataclasses import dataclass
-from enum import IntEnum, IntFlag
+from enum import IntEnum
 from functools import lru_cache
 from typing import ClassVar
 
 import numpy as np
 
+from .drivetrain import (
+    motor_to_wheel_angle, motor_to_wheel_torque, motor_to_wheel_velocity, wheel_to_motor_torque,
+    wheel_to_motor_velocity,
+)
+from .odrive_defs import (
+    DEFAULT_LIMITS, DEFAULT_NODE_IDS, NODE_ID_MAX, RESERVED_NODE_IDS, AxisState, Cmd, ControlMode, InputMode,
+    Limits, ODriveError, ProcedureResult, arbitration_id, split_id, validate_node_ids,
+)
 from .wire import FrameError, check_dlc, is_int, pack_f32, unpack_f32
 
 __all__ = [
@@ -90,169 +97,6 @@ __all__ = [
     "motor_to_wheel_velocity",
     "motor_to_wheel_angle",
 ]
-
-NODE_ID_MAX = 0x3F
-#: Wheel index -> node id, FL, FR, RL, RR.
-DEFAULT_NODE_IDS: tuple[int, int, int, int] = (0, 1, 2, 3)
-#: Node 4's id block (0x080-0x09F) is the project's e-stop and IMU frames.
-RESERVED_NODE_IDS = frozenset({4})
-
-
-class Cmd(IntEnum):
-    HEARTBEAT = 0x01
-    ESTOP = 0x02
-    GET_ERROR = 0x03
-    SET_AXIS_STATE = 0x07
-    GET_ENCODER_ESTIMATES = 0x09
-    SET_CONTROLLER_MODE = 0x0B
-    SET_INPUT_TORQUE = 0x0E
-    GET_BUS_VOLTAGE_CURRENT = 0x17
-    CLEAR_ERRORS = 0x18
-    GET_TORQUES = 0x1C
-
-
-class AxisState(IntEnum):
-    UNDEFINED = 0
-    IDLE = 1
-    STARTUP_SEQUENCE = 2
-    FULL_CALIBRATION_SEQUENCE = 3
-    MOTOR_CALIBRATION = 4
-    SENSORLESS_CONTROL = 5
-    ENCODER_INDEX_SEARCH = 6
-    ENCODER_OFFSET_CALIBRATION = 7
-    CLOSED_LOOP_CONTROL = 8
-    LOCKIN_SPIN = 9
-    ENCODER_DIR_FIND = 10
-    HOMING = 11
-    ENCODER_HALL_POLARITY_CALIBRATION = 12
-    ENCODER_HALL_PHASE_CALIBRATION = 13
-    ANTICOGGING_CALIBRATION = 14
-
-
-class ControlMode(IntEnum):
-    VOLTAGE_CONTROL = 0
-    TORQUE_CONTROL = 1
-    VELOCITY_CONTROL = 2
-    POSITION_CONTROL = 3
-
-
-class InputMode(IntEnum):
-    INACTIVE = 0
-    PASSTHROUGH = 1
-    VEL_RAMP = 2
-    POS_FILTER = 3
-    MIX_CHANNELS = 4
-    TRAP_TRAJ = 5
-    TORQUE_RAMP = 6
-    MIRROR = 7
-    TUNING = 8
-
-
-class ProcedureResult(IntEnum):
-    SUCCESS = 0
-    BUSY = 1
-    CANCELLED = 2
-    DISARMED = 3
-    NO_RESPONSE = 4
-    POLE_PAIR_CPR_MISMATCH = 5
-    PHASE_RESISTANCE_OUT_OF_RANGE = 6
-    PHASE_INDUCTANCE_OUT_OF_RANGE = 7
-    UNBALANCED_PHASES = 8
-    INVALID_MOTOR_TYPE = 9
-    ILLEGAL_HALL_STATE = 10
-    TIMEOUT = 11
-    HOMING_WITHOUT_ENDSTOP = 12
-    INVALID_STATE = 13
-    NOT_CALIBRATED = 14
-    NOT_CONVERGING = 15
-
-
-class ODriveError(IntFlag):
-    """0.6 ``ODrive.Error`` bits (heartbeat axis_error, Get_Error fields)."""
-
-    NONE = 0
-    INITIALIZING = 0x1
-    SYSTEM_LEVEL = 0x2
-    TIMING_ERROR = 0x4
-    MISSING_ESTIMATE = 0x8
-    BAD_CONFIG = 0x10
-    DRV_FAULT = 0x20
-    MISSING_INPUT = 0x40
-    DC_BUS_OVER_VOLTAGE = 0x100
-    DC_BUS_UNDER_VOLTAGE = 0x200
-    DC_BUS_OVER_CURRENT = 0x400
-    DC_BUS_OVER_REGEN_CURRENT = 0x800
-    CURRENT_LIMIT_VIOLATION = 0x1000
-    MOTOR_OVER_TEMP = 0x2000
-    INVERTER_OVER_TEMP = 0x4000
-    VELOCITY_LIMIT_VIOLATION = 0x8000
-    POSITION_LIMIT_VIOLATION = 0x10000
-    WATCHDOG_TIMER_EXPIRED = 0x1000000
-    ESTOP_REQUESTED = 0x2000000
-    SPINOUT_DETECTED = 0x4000000
-    BRAKE_RESISTOR_DISARMED = 0x8000000
-    THERMISTOR_DISCONNECTED = 0x10000000
-    CALIBRATION_ERROR = 0x40000000
-
-
-@dataclass(frozen=True)
-class Limits:
-    """Plausibility bounds applied on encode and decode (motor side, bus units).
-
-    A frame outside them raises FrameError(kind="range"): the sender refuses
-    to put it on the bus, the receiver refuses to act on it. The torque
-    estimate gets a looser bound than the command because a measured torque
-    overshoots a saturated setpoint a little and must still be delivered.
-    """
-
-    torque_abs_max: float = 1.2  # N m: Set_Input_Torque, Get_Torques.target
-    torque_estimate_abs_max: float = 2.4  # N m: Get_Torques.estimate
-    vel_abs_max: float = 200.0  # rev/s: Get_Encoder_Estimates.vel
-    bus_voltage_max: float = 100.0  # V
-    bus_current_abs_max: float = 200.0  # A
-
-    def __post_init__(self) -> None:
-        for name in ("torque_abs_max", "torque_estimate_abs_max", "vel_abs_max", "bus_voltage_max", "bus_current_abs_max"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise ValueError(f"Limits.{name} must be a finite positive number, got {v!r}")
-
-    @classmethod
-    def for_wheel_torque(cls, tau_max_wheel: float, gear_ratio: float, margin: float = 1.0, **kw) -> "Limits":
-        """Bounds for a car whose wheel torque limit is ``tau_max_wheel`` (N m)."""
-        t = float(tau_max_wheel) / float(gear_ratio) * float(margin)
-        return cls(torque_abs_max=t, torque_estimate_abs_max=2.0 * t, **kw)
-
-
-DEFAULT_LIMITS = Limits()
-
-
-def arbitration_id(node_id: int, cmd: int) -> int:
-    if node_id.__class__ is int and 0 <= node_id <= NODE_ID_MAX and node_id not in RESERVED_NODE_IDS:
-        return node_id << 5 | int(cmd)
-    if not (is_int(node_id) and 0 <= node_id <= NODE_ID_MAX):
-        raise FrameError(f"node_id {node_id!r} not in 0..{NODE_ID_MAX}", "unknown_id")
-    if node_id in RESERVED_NODE_IDS:
-        raise FrameError(f"node_id {node_id} is reserved for the project's frames", "unknown_id")
-    return int(node_id) << 5 | int(cmd)
-
-
-def split_id(arbitration_id: int) -> tuple[int, int]:
-    """(node_id, cmd_id) of an 11-bit CANSimple id."""
-    return arbitration_id >> 5, arbitration_id & 0x1F
-
-
-def validate_node_ids(node_ids) -> tuple[int, ...]:
-    """Node-id config check: distinct ints in 0..63, none reserved. ValueError otherwise."""
-    ids = tuple(node_ids)
-    for n in ids:
-        if not (is_int(n) and 0 <= n <= NODE_ID_MAX):
-            raise ValueError(f"node id {n!r} not an int in 0..{NODE_ID_MAX}")
-        if n in RESERVED_NODE_IDS:
-            raise ValueError(f"node id {n} is reserved (ids 0x080-0x09F carry the e-stop and IMU frames)")
-    if len(set(ids)) != len(ids):
-        raise ValueError(f"node ids {ids} are not distinct")
-    return ids
 
 
 @lru_cache(maxsize=256)
@@ -821,58 +665,3 @@ def decode_odrive(arbitration_id: int, data: bytes, node_ids=DEFAULT_NODE_IDS, l
         raise FrameError(f"id 0x{arbitration_id:03X}: cmd 0x{cmd:02X} not in this bus' CANSimple set", "unknown_id")
     check_dlc(cls.__name__, data, cls.ACCEPT_DLC)
     return cls.from_payload(node_id, bytes(data), limits)
-
-
-# --- drive-train mapping (pure; floats or numpy arrays) -----------------------
-#
-# Convention: the motor turns gear_ratio times faster than the wheel, so
-# wheel torque = gear_ratio * motor torque (losses neglected), and
-# direction = +1 if positive motor rotation drives the wheel forward, -1 if
-# the motor is mounted mirrored (typically the right-hand side).
-
-
-def _check_drive(gear_ratio, direction) -> None:
-    # Scalars are the per-frame hot path (several calls per wheel per control
-    # period): check them without numpy, which costs ~20 us a call.
-    gc, dc = gear_ratio.__class__, direction.__class__
-    if (gc is float or gc is int) and (dc is float or dc is int):
-        if not (math.isfinite(gear_ratio) and gear_ratio > 0):
-            raise ValueError(f"gear_ratio must be finite and > 0, got {gear_ratio!r}")
-        if direction not in (1, -1):
-            raise ValueError(f"direction must be +1 or -1, got {direction!r}")
-        return
-    g = np.asarray(gear_ratio, dtype=float)
-    d = np.asarray(direction, dtype=float)
-    if not (np.all(np.isfinite(g)) and np.all(g > 0)):
-        raise ValueError(f"gear_ratio must be finite and > 0, got {gear_ratio!r}")
-    if not np.all(np.abs(d) == 1.0):
-        raise ValueError(f"direction must be +1 or -1, got {direction!r}")
-
-
-def wheel_to_motor_torque(tau_wheel, gear_ratio, direction):
-    """Motor torque on the bus [N m] = wheel torque / gear_ratio * direction."""
-    _check_drive(gear_ratio, direction)
-    return tau_wheel / gear_ratio * direction
-
-
-def motor_to_wheel_torque(tau_motor, gear_ratio, direction):
-    """Inverse of :func:`wheel_to_motor_torque` (direction is its own inverse)."""
-    _check_drive(gear_ratio, direction)
-    return tau_motor * gear_ratio * direction
-
-
-def wheel_to_motor_velocity(omega_wheel, gear_ratio, direction):
-    """Wheel speed [rad/s] -> motor speed on the bus [rev/s]."""
-    _check_drive(gear_ratio, direction)
-    return omega_wheel * gear_ratio * direction / (2.0 * math.pi)
-
-
-def motor_to_wheel_velocity(vel_motor_rev_s, gear_ratio, direction):
-    """Motor speed on the bus [rev/s] -> wheel speed [rad/s]."""
-    _check_drive(gear_ratio, direction)
-    return vel_motor_rev_s * (2.0 * math.pi) / gear_ratio * direction
-
-
-def motor_to_wheel_angle(pos_motor_rev, gear_ratio, direction):
-    """Motor position on the bus [rev] -> wheel angle [rad]."""
-    return motor_to_wheel_velocity(pos_motor_rev, gear_ratio, direction)
