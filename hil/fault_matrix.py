@@ -650,11 +650,17 @@ def _clean(x):
     return x
 
 
-def main(argv: Optional[list] = None) -> int:
-    """`python -m hil.fault_matrix ...`, the same as `hil faults ...`."""
-    from hil.cli import main as hil_main
+def main(argv: Optional[list[str]] = None) -> int:
+    """`python -m hil.fault_matrix ...`, the same as `hil faults ...` (its own parser: hil.cli imports this module)."""
+    from protocol.cli import OneLineParser, guarded
 
-    return hil_main(["faults", *(argv if argv is not None else sys.argv[1:])])
+    def body(args: list[str]) -> int:
+        ap = OneLineParser(prog="hil")
+        add_faults_parser(ap.add_subparsers(dest="cmd", required=True))
+        a = ap.parse_args(["faults", *args])
+        return a.func(a)
+
+    return guarded("hil faults", body, argv)
 
 
 if __name__ == "__main__":

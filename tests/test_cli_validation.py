@@ -288,10 +288,10 @@ class _FullDisk:
 def _full_disk_after(monkeypatch, room: int) -> None:
     import builtins
 
-    from protocol import mcap_log
+    from protocol import mcap_writer  # where McapLogWriter opens its file
 
     real_open = builtins.open
-    monkeypatch.setattr(mcap_log, "open", lambda p, mode="r", *a, **k: _FullDisk(real_open(p, mode, *a, **k), room),
+    monkeypatch.setattr(mcap_writer, "open", lambda p, mode="r", *a, **k: _FullDisk(real_open(p, mode, *a, **k), room),
                         raising=False)
 
 

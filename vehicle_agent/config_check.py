@@ -17,6 +17,10 @@ from __future__ import annotations
 import math
 from typing import Any, Callable, Mapping
 
+
+class ParamsError(ValueError):
+    """The controller parameter file is missing a key or has a bad value (vehicle_agent.manoeuvres re-exports it)."""
+
 Check = Callable[[Any], str]  # "" when fine, else what is allowed
 
 
@@ -96,8 +100,6 @@ def check_controller_config(doc: Mapping[str, Any], source: str) -> Mapping[str,
     """doc if every value is usable, else ParamsError naming the file and the first bad value."""
     bad = problems(doc)
     if bad:
-        from .manoeuvres import ParamsError
-
         more = f" (and {len(bad) - 1} more)" if len(bad) > 1 else ""
         raise ParamsError(f"{source}: {bad[0]}{more}")
     return doc

@@ -20,15 +20,12 @@ else:  # pragma: no cover
     import tomli as tomllib
 
 from . import equilibrium
+from .config_check import ParamsError, check_controller_config
 from .controller import ControllerParams, Gains, Plan, Pulse, Segment
 from .params import SIM, VehicleParams
 
 DEFAULT_PARAMS_FILE = Path(__file__).with_name("controller_params.toml")
 MANOEUVRES = ("circle", "figure-eight")
-
-
-class ParamsError(ValueError):
-    """The controller parameter file is missing a key or has a bad value."""
 
 
 def load_params_file(path: str | Path | None = None) -> dict[str, Any]:
@@ -38,8 +35,6 @@ def load_params_file(path: str | Path | None = None) -> dict[str, Any]:
             doc = tomllib.load(f)
     except (OSError, tomllib.TOMLDecodeError) as e:
         raise ParamsError(f"cannot read controller parameters {p}: {e}") from None
-    from .config_check import check_controller_config
-
     return dict(check_controller_config(doc, str(p)))  # a bad value stops start-up, not a drift
 
 
