@@ -94,6 +94,7 @@ class RunConfig:
     arm_at: float = 0.6  # s: after the gyro calibration window
     start_at: float = 0.8
     tail_s: float = 0.5  # keep logging after the manoeuvre ends
+    end_when_over: bool = True  # end tail_s after the manoeuvre is over (its stop phase ends itself at rest)
     bus_channel: Optional[str] = None
     bus_interface: str = "lockstep"  # or "virtual" (python-can's threaded in-process bus)
     log_frames: bool = True
@@ -181,10 +182,13 @@ class LockstepRun:
         n_ctl = int(round(total * rc.control_hz))
         hb_every = max(1, int(round(rc.control_hz / rc.heartbeat_hz)))
         started = False
+        over_at: Optional[float] = None  # when the agent dropped the plan (the supervisor left running/stopping)
         next_tick = 0.0
         try:
-            for k in range(n_ctl):
+            for k in range(n_ctl):  # the plan's durations bound the run; its stop phase usually ends it sooner
                 t = k / rc.control_hz
+                if over_at is not None and t >= over_at + rc.tail_s - 1e-9:
+                    break
                 self.clock.advance_to(t)
                 if self.heartbeat and k % hb_every == 0:
                     self.link.submit("heartbeat", t)
@@ -196,6 +200,8 @@ class LockstepRun:
                 self.injector.on_control(t)
                 if self.agent_alive:
                     self.agent.step()
+                    if rc.end_when_over and started and over_at is None and self.agent.plan is None:
+                        over_at = t
                 if self.log:
                     x = self.car.plant.x
                     self.log.truth(int(round(t * 1e9)), x, self.car.tau_cmd)

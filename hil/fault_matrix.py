@@ -14,7 +14,8 @@ computed from what went on the bus (not from what the agent noticed):
 ========================  =================================================  ===========================
 fault                     cause                                              limit (from the cause)
 ========================  =================================================  ===========================
-link-loss                 last heartbeat + link_timeout (0.5 s)              stop_ramp_s + 1 plant step
+link-loss                 last heartbeat + link_timeout (0.5 s)              controlled_stop_s +
+                                                                             stop_ramp_s + 1 plant step
 imu-stale                 last valid IMU sample + imu_timeout (50 ms)        stop_ramp_s + 1 plant step
 imu-garbage               the checksum burst (3rd bad sample in 0.1 s), or   stop_ramp_s + 1 plant step
                           stale, whichever comes first
@@ -36,6 +37,13 @@ as does a timeout that expires between two periods (heartbeat loss). "1 plant
 step" is the HIL's actuation latency: the plant samples the axes' state once
 per step. Rows whose cause lands just after an agent period therefore use the
 whole allowance (zero margin); that is the worst case the limit describes.
+
+Link loss is the one *controlled* stop (notes/stopping.md): the agent still
+trusts its sensors, so its controller leaves the drift and brakes the car to
+rest before the axes idle. Its row is judged on the car's motion as well, from
+the truth: when the torque is zero for good the car is at rest (speed below
+REST_SPEED), from the supervisor's stop on the car turns less than
+MAX_TURN_DEG, and |r| has decayed below R_SETTLED within R_SETTLE_S of it.
 
 Every row also checks the latch: from the limit on until the script's first
 accepted reset/arm, torque is zero, every emulated axis is idle and the agent
@@ -74,6 +82,10 @@ from .can_lockstep import LockstepRun, RunConfig
 from .faults import FaultInjector, parse_fault
 
 ZERO_EPS = 1e-6  # N m: |tau| at or below this is zero (an idle axis gives exactly 0.0)
+CONTROLLED = frozenset({"link-loss"})  # fault kinds whose stop is the controller's (notes/stopping.md)
+REST_SPEED = 0.05  # m/s: at rest
+MAX_TURN_DEG = 90.0  # a controlled stop out of a drift turns the car less than this after it begins
+R_SETTLED, R_SETTLE_S = 0.2, 1.0  # rad/s, s: |r| below this within this long of the stop's start
 _NS = 1_000_000_000
 
 
@@ -114,7 +126,8 @@ def default_cases(t: float = 6.0) -> list[Case]:
     reset_arm = s((1.2, "reset"), (1.5, "arm"))
     estop_script = s((0.5, "reset"), (1.0, "reset"), (1.3, "arm"))  # first reset: e-stop quiet < 0.5 s
     return [
-        Case("link-loss", (f"link-loss@{t:g}+1",), s((1.5, "arm")), (True,), latched="disarmed"),
+        # the controlled stop takes ~2.1 s from the cause (t + 0.5 s): re-armed once it is over
+        Case("link-loss", (f"link-loss@{t:g}+1",), s((4.0, "arm")), (True,), latched="disarmed", end_s=t + 4.7),
         Case("imu-stale", (f"imu-stale@{t:g}+0.5",), reset_arm, (True, True)),
         Case("imu-garbage", (f"imu-garbage@{t:g}+0.5",), reset_arm, (True, True)),
         # reset while the fault persists is accepted (it disarms and sends Clear_Errors), but the error
@@ -304,8 +317,9 @@ def _cause(inj: MatrixInjector, run: LockstepRun) -> Optional[tuple[int, int, st
     if a is None:
         return None
     f = a.fault
-    if f.kind == "link-loss":
-        return _ns(inj.link_hb_at_start) + _ns(lim.link_timeout), ramp, "last heartbeat + link timeout"
+    if f.kind == "link-loss":  # a controlled stop: the supervisor's bound for it
+        return (_ns(inj.link_hb_at_start) + _ns(lim.link_timeout), _ns(lim.controlled_stop_s) + ramp,
+                "last heartbeat + link timeout")
     if f.kind in ("imu-stale", "imu-garbage"):
         good = a.extra.get("imu_last_good")
         c_stale = _ceil_tick(_ns(good), P) + _ns(lim.imu_timeout) if good is not None else _ns(a.t0)
@@ -338,7 +352,7 @@ def _read_log(path: str, vid: str):
     truth, states, stats = [], [], []
     for topic, _schema, _t, d in read_messages(path, topics=[tk, sk, ck]):
         if topic == tk:
-            truth.append((d["t_ns"], max(abs(x) for x in d["tau"])))
+            truth.append((d["t_ns"], max(abs(x) for x in d["tau"]), d["psi"], d["r"], math.hypot(d["u"], d["v"])))
         elif topic == sk:
             states.append((d["t_ns"], d["safety_state"]))
         else:
@@ -351,7 +365,8 @@ def _judge(case: Case, run: MatrixRun, path: str, t_fault: float) -> Row:
     inj: MatrixInjector = run.injector
     fail: list[str] = []
     row = Row(case.name, ", ".join(case.faults), False, fail, t_fault=t_fault)
-    truth, states, stats = _read_log(path, run.rc.vehicle_id)
+    motion, states, stats = _read_log(path, run.rc.vehicle_id)
+    truth = [x[:2] for x in motion]
     tf = _ns(inj.history[0].t0) if inj.history else _ns(t_fault)
     after = [(t, m) for t, m in truth if t >= tf]
     if not after:
@@ -405,6 +420,10 @@ def _judge(case: Case, run: MatrixRun, path: str, t_fault: float) -> Row:
         if t_zero - tc > limit:
             fail.append(f"time to zero {row.time_to_zero_s:.4f} s > limit {row.limit_s:.4f} s ({what})")
     deadline = tc + limit
+    controlled = inj.history[0].fault.kind in CONTROLLED
+    if controlled and row.time_to_zero_s is not None:
+        _judge_controlled(motion, states, tc, _ns(row.time_to_zero_s) + tc, row)
+        deadline = min(deadline, _ns(row.time_to_zero_s) + tc)  # the latch holds from the car's rest on
     row.tau_max_after_limit = max((m for t, m in after if t >= deadline), default=0.0)
     if row.tau_max_after_limit > ZERO_EPS:
         fail.append(f"|tau| {row.tau_max_after_limit:.4f} N m after the limit")
@@ -426,6 +445,32 @@ def _judge(case: Case, run: MatrixRun, path: str, t_fault: float) -> Row:
     row.extra["latched_until"] = None if math.isinf(t_release) else t_release
     row.passed = not fail
     return row
+
+
+def _judge_controlled(motion, states, tc: int, t_zero: int, row: Row) -> None:
+    """A controlled stop, from the truth: at rest when the torque goes, no spin on the way."""
+    fail, ex = row.failures, row.extra
+    t_stop = next((t for t, st in states if t >= tc - _NS // 10 and st == "stopping"), None)
+    if t_stop is None:
+        fail.append("the supervisor never started a stop")
+        return
+    seg = [x for x in motion if t_stop <= x[0] <= t_zero]
+    psi0, r0 = seg[0][2], seg[0][3]
+    ex["stop_start"] = t_stop / _NS
+    ex["r_at_stop"] = r0
+    ex["turn_after_stop_deg"] = math.degrees(max(abs(x[2] - psi0) for x in seg))
+    ex["r_max_after_settle"] = max((abs(x[3]) for x in seg if x[0] >= t_stop + _ns(R_SETTLE_S)), default=0.0)
+    ex["speed_at_zero"] = seg[-1][4]
+    ex["rest_after_cause_s"] = next(((x[0] - tc) / _NS for x in seg if x[4] < REST_SPEED), None)
+    if ex["speed_at_zero"] >= REST_SPEED:
+        fail.append(f"controlled stop: speed {ex['speed_at_zero']:.3f} m/s when the torque went to zero "
+                    f"(>= {REST_SPEED} m/s: not at rest)")
+    if ex["turn_after_stop_deg"] >= MAX_TURN_DEG:
+        fail.append(f"controlled stop: the car turned {ex['turn_after_stop_deg']:.1f} deg after the stop began "
+                    f"(>= {MAX_TURN_DEG:g}: a spin)")
+    if ex["r_max_after_settle"] >= R_SETTLED:
+        fail.append(f"controlled stop: |r| {ex['r_max_after_settle']:.3f} rad/s more than {R_SETTLE_S:g} s after "
+                    f"the stop began (>= {R_SETTLED})")
 
 
 def _judge_fuzz(case, run, path, truth, states, stats, row: Row) -> None:
@@ -505,7 +550,8 @@ def _hold_s(case: Case, rc: RunConfig, t_fault: float) -> float:
 def run_case(case: Case, out_dir: str, estimator: str = "ukf", seed: int = 0, t_fault: float = 6.0) -> Row:
     faults = [parse_fault(s) for s in case.faults]
     rc = RunConfig(scenario="circle", seed=seed, estimator=estimator, faults=faults,
-                   bus_channel=f"fault-matrix-{uuid.uuid4().hex[:12]}")
+                   bus_channel=f"fault-matrix-{uuid.uuid4().hex[:12]}",
+                   end_when_over=case.fuzz)  # fault rows run their script to end_s
     rc.plan_overrides = {"hold_s": _hold_s(case, rc, t_fault)}
     os.makedirs(out_dir, exist_ok=True)
     path = os.path.join(out_dir, case.name.replace(":", "_") + ".mcap")

@@ -1059,7 +1059,7 @@ def closed_loop_rerun(log: ReplayLog, opts: Optional[ReplayOptions] = None, out:
         plan = run.agent.plans[rc.scenario]
         n_log = len(log.truth)
         run.rc = rc.__class__(**{**rc.__dict__, "tail_s": n_log / rc.control_hz - rc.start_at
-                                 - sum(sg.duration for sg in plan.segments)})
+                                 - sum(sg.duration for sg in plan.segments), "end_when_over": False})
         run.run()
     finally:
         if tmp:

@@ -223,7 +223,13 @@ def test_condition_state_table(state, cond):
     tau_before = rig.sup.tau
     out = rig.step(**{"tau_request": (0.4,) * 4, **CONDITIONS[cond](rig.t)})
     assert out.state is first
-    if first is ST:
+    controlled = state is R and cond == "link"
+    if controlled:
+        # a controlled stop: the controller's request passes, as while running, until the car is at rest
+        assert out.tau == (0.4,) * 4 and rig.sup.stop_controlled and out.axes_closed_loop
+        outs = [rig.step(**{"tau_request": (0.4,) * 4, **CONDITIONS[cond](rig.t)}) for _ in range(60)]
+        assert all(o.state is ST and o.tau == (0.4,) * 4 for o in outs)  # 0.3 s on: still the controller's
+    elif first is ST:
         # a ramp: every wheel strictly smaller but not yet zero
         assert all(0 < b < a for a, b in zip(tau_before, out.tau)), (tau_before, out.tau)
         assert out.axes_closed_loop
@@ -231,9 +237,9 @@ def test_condition_state_table(state, cond):
         assert out.tau == (0, 0, 0, 0)
         assert out.axes_closed_loop == (first is A)
     if state is not first:
-        assert out.events and out.events[-1].to_state is first
-    for _ in range(60):  # the condition persists for 0.3 s
-        out = rig.step(**{"tau_request": (0.4,) * 4, **CONDITIONS[cond](rig.t)})
+        assert rig.outs[-1 - 60 * controlled].events[-1].to_state is first
+    for _ in range(60):  # the condition persists for 0.3 s (and a controlled stop's controller is done)
+        out = rig.step(**{"tau_request": (0.4,) * 4, **CONDITIONS[cond](rig.t), "controller_stopped": True})
     assert out.state is settled and out.tau == (0, 0, 0, 0)
 
 
@@ -315,7 +321,9 @@ def test_non_finite_request_while_stopping_keeps_ramp_but_ends_faulted():
 
 # --- ground-station link loss ----------------------------------------------------
 
-def test_link_loss_while_running_ramps_to_zero_and_idles_in_time():
+def test_link_loss_while_running_is_a_controlled_stop_then_disarms():
+    """The agent still trusts its sensors: the controller's stop law drives (running's limits) until
+    it reports the car at rest, then a ramp from there and axes idle (notes/stopping.md)."""
     t0 = 1.0
     rig = Rig()
     rig.link_last = t0
@@ -327,28 +335,72 @@ def test_link_loss_while_running_ramps_to_zero_and_idles_in_time():
     assert all(o.state is State.RUNNING and o.tau == (0.8,) * 4 for o in outs)
     assert rig.ts[-1] == 1.5
     out = rig.step(tau_request=(0.8,) * 4)  # t = 1.505: link age 0.505 > 0.5
-    assert out.state is State.STOPPING and kinds(out) == [Kind.LINK]
-    assert "1.700" in out.events[0].reason  # deadline = last heartbeat + 0.5 + 0.2
-    assert out.tau == pytest.approx((0.775,) * 4)
-    outs = [out] + rig.until(400, tau_request=(0.8,) * 4)
+    assert out.state is State.STOPPING and kinds(out) == [Kind.LINK] and rig.sup.stop_controlled
+    assert "controlled stop" in out.events[0].reason
+    assert "7.700" in out.events[0].reason  # bound = last heartbeat + 0.5 + controlled_stop_s 6 + 0.2
+    assert out.tau == (0.8,) * 4  # the request passes
+    # the controller's stop law: a braking request, rate limited exactly as while running
+    outs = rig.until(500, tau_request=(-0.2, -0.2, -0.3, -0.1))
+    assert all(o.state is State.STOPPING and o.axes_closed_loop for o in outs)
+    taus = [o.tau[0] for o in [out] + outs]
+    assert all(a - b == pytest.approx(0.025) or b == -0.2 for a, b in zip(taus, taus[1:]))
+    assert outs[-1].tau == (-0.2, -0.2, -0.3, -0.1)
+    # the car at rest: the controller is done (zero request) and says so; a ramp, then disarmed
+    out = rig.step(controller_stopped=True)
+    assert out.state is State.STOPPING and not rig.sup.stop_controlled and kinds(out) == [Kind.CONTROLLED]
+    assert rig.sup.stop_deadline == pytest.approx(2.7)  # t + stop_ramp_s
+    outs = [out] + rig.until(560, controller_stopped=True)
     ts = rig.ts[-len(outs):]
     zero_at = next(t for t, o in zip(ts, outs) if o.tau == (0, 0, 0, 0))
-    assert zero_at == pytest.approx(1.66)  # rate_max 5 N m/s: 0.8 N m in 0.16 s
-    assert zero_at <= t0 + LIM.link_timeout + LIM.stop_ramp_s
+    assert zero_at == pytest.approx(2.5 + 0.3 / 5.0 - 0.005)  # the largest wheel: 12 steps at rate_max
     for t, o in zip(ts, outs):
-        if t >= zero_at:
+        if t >= zero_at - 1e-9:
             assert o.tau == (0, 0, 0, 0) and not o.axes_closed_loop and o.state is State.DISARMED
         else:
             assert o.axes_closed_loop and o.state is State.STOPPING
-    # each step moves down by exactly one rate step, never more
-    taus = [o.tau[0] for o in outs]
-    assert all(a - b == pytest.approx(0.025) or b == 0.0 for a, b in zip(taus, taus[1:]) if a > 0)
+    assert kinds(rig.outs[round(zero_at * HZ)]) == [Kind.STOP_DONE]
 
 
-def test_link_loss_hardware_profile_ramp_is_steeper_to_meet_deadline():
+def test_controlled_stop_that_never_finishes_ramps_at_its_bound():
+    rig = Rig()
+    rig.link_last = 1.0
+    rig.to_running()
+    outs = rig.until(round(7.5 * HZ), tau_request=(0.4,) * 4)  # a controller that never reports rest
+    assert outs[-1].state is State.STOPPING and outs[-1].tau == (0.4,) * 4
+    out = rig.step(tau_request=(0.4,) * 4)  # t = 7.5: 6 s after the cause, 0.2 s before the bound
+    assert not rig.sup.stop_controlled and kinds(out) == [Kind.CONTROLLED] and "within 6.000 s" in out.events[0].reason
+    outs = [out] + rig.until(round(7.8 * HZ), tau_request=(0.4,) * 4)
+    zero = [t for t, o in zip(rig.ts[-len(outs):], outs) if o.tau == (0, 0, 0, 0)]
+    assert zero[0] == pytest.approx(7.5 + 0.4 / 5.0 - 0.005) and zero[0] <= 7.7  # 16 rate steps
+    assert rig.outs[-1].state is State.DISARMED
+
+
+def test_a_cause_that_needs_a_ramp_ends_a_controlled_stop():
+    rig = Rig()
+    rig.link_last = 1.0
+    rig.to_running()
+    rig.until(round(2.0 * HZ), tau_request=(0.4,) * 4)
+    assert rig.sup.state is State.STOPPING and rig.sup.stop_controlled
+    out = rig.step(tau_request=(0.4,) * 4, imu_last_valid_t=rig.t - 0.06)  # IMU stale: r can't be trusted
+    assert not rig.sup.stop_controlled and rig.sup.stop_target is State.FAULTED
+    assert rig.sup.stop_deadline == pytest.approx(rig.ts[-1] - 0.01 + 0.2)  # the IMU's cause + stop_ramp_s
+    assert out.tau == pytest.approx((0.375,) * 4)  # ramping, whatever the request
+    outs = rig.run(40, tau_request=(0.4,) * 4, imu_last_valid_t=rig.ts[-1] - 0.06, controller_stopped=True)
+    assert outs[-1].state is State.FAULTED and outs[-1].tau == (0, 0, 0, 0)
+    # and a NaN request during a controlled stop: a ramp (never passed on), ending faulted
+    rig = Rig()
+    rig.link_last = 1.0
+    rig.to_running()
+    rig.until(round(2.0 * HZ), tau_request=(0.4,) * 4)
+    out = rig.step(tau_request=(0.4, float("nan"), 0.4, 0.4))
+    assert out.tau == pytest.approx((0.375,) * 4) and kinds(out) == [Kind.TORQUE]
+    assert rig.run(20)[-1].state is State.FAULTED
+
+
+def test_hardware_profile_ramp_is_steeper_to_meet_deadline():
     lim = S.SafetyLimits.for_profile(HARDWARE)
     rig = Rig(lim)
-    rig.link_last = 1.0
+    rig.imu_last = 1.45  # IMU stale: cause 1.45 + 0.05, deadline 1.7
     rig.to_running(tau=(1.2, -1.2, 0.6, 0.0))
     rig.until(301, tau_request=(1.2, -1.2, 0.6, 0.0))
     assert rig.outs[-1].tau == (1.2, -1.2, 0.6, 0.0)
@@ -363,7 +415,7 @@ def test_link_loss_hardware_profile_ramp_is_steeper_to_meet_deadline():
             # the small wheel ramps at rate_max: 0.6 N m in 0.12 s
             assert o.tau[2] == pytest.approx(max(0.0, 0.6 - 5.0 * (t - 1.5)), abs=1e-9)
         else:
-            assert o.tau == (0, 0, 0, 0) and o.state is State.DISARMED and not o.axes_closed_loop
+            assert o.tau == (0, 0, 0, 0) and o.state is State.FAULTED and not o.axes_closed_loop
     assert ts[339 - 301] == pytest.approx(1.695) and outs[339 - 301].tau[0] > 0
     assert outs[340 - 301].tau == (0, 0, 0, 0)
 
@@ -661,23 +713,38 @@ def test_late_detected_cause_tightens_the_deadline():
     rig.run(40, tau_request=(0.8,) * 4)
     k = rig.k
     rig.step(commands=("stop",))  # deadline t_k + 0.2
-    # link heartbeat was already 0.65 s old: deadline = (t - 0.65) + 0.5 + 0.2 = t + 0.05
-    out = rig.step(link_alive_t=rig.t - 0.65)
-    outs = [out] + rig.run(20, link_alive_t=rig.t - 0.65)
+    # the last valid IMU frame was already 0.2 s old: deadline = (t - 0.2) + 0.05 + 0.2 = t + 0.05
+    out = rig.step(imu_last_valid_t=rig.t - 0.2)
+    outs = [out] + rig.run(20, imu_last_valid_t=rig.t - 0.2)
     ts = rig.ts[k + 1:]
     zero_at = next(t for t, o in zip(ts, outs) if o.tau == (0, 0, 0, 0))
     assert zero_at == pytest.approx(T(k + 1) + 0.05)
+    # a link loss (a controlled cause) during a ramp stop: the ramp stays, the target becomes disarmed
+    rig = Rig()
+    rig.to_running()
+    rig.run(40, tau_request=(0.8,) * 4)
+    rig.step(commands=("stop",))
+    out = rig.step(link_alive_t=rig.t - 0.65)
+    assert not rig.sup.stop_controlled and rig.sup.stop_target is State.DISARMED
+    assert rig.sup.stop_deadline == pytest.approx(rig.ts[-2] + 0.2) and out.tau[0] == pytest.approx(0.75)
 
 
 def test_cause_noticed_after_its_deadline_cuts_torque_at_once():
-    """A stalled loop that wakes to a 2 s old heartbeat is already past
-    last heartbeat + link_timeout + stop_ramp_s: zero now, then disarmed."""
+    """A stalled loop that wakes to a 7 s old heartbeat is already past last heartbeat +
+    link_timeout + controlled_stop_s + stop_ramp_s: zero now, then disarmed. At 2 s old the
+    controlled stop still has 4 s to bring the car to rest."""
+    rig = Rig()
+    rig.to_running()
+    rig.run(40, tau_request=(0.8,) * 4)
+    out = rig.step(link_alive_t=rig.t - 7.0, tau_request=(0.8,) * 4)
+    assert out.tau == (0, 0, 0, 0) and out.state is State.DISARMED and not out.axes_closed_loop
+    assert kinds(out) == [Kind.LINK, Kind.CONTROLLED, Kind.STOP_DONE]
     rig = Rig()
     rig.to_running()
     rig.run(40, tau_request=(0.8,) * 4)
     out = rig.step(link_alive_t=rig.t - 2.0, tau_request=(0.8,) * 4)
-    assert out.tau == (0, 0, 0, 0) and out.state is State.DISARMED and not out.axes_closed_loop
-    assert kinds(out) == [Kind.LINK, Kind.STOP_DONE]
+    assert out.state is State.STOPPING and rig.sup.stop_controlled and out.tau == (0.8,) * 4
+    assert rig.sup.stop_deadline == pytest.approx(rig.ts[-1] - 2.0 + 0.5 + 6.0 + 0.2)
 
 
 # --- purity and a long mission -----------------------------------------------------
@@ -718,6 +785,7 @@ def test_three_minute_mission_event_log():
         30.0: dict(commands=("stop",)),
         31.0: dict(commands=("start",)),
         60.0: "wifi-drop",            # 1 s dropout
+        61.5: dict(controller_stopped=True),  # the controlled stop's controller has the car at rest
         63.0: dict(commands=("arm",)),
         63.5: dict(commands=("start",)),
         90.0: "imu-hiccup",           # 80 ms without IMU
@@ -760,5 +828,5 @@ def test_three_minute_mission_event_log():
         (150.0, "faulted", Kind.ESTOP), (152.0, "disarmed", Kind.COMMAND),
         (170.0, "armed", Kind.COMMAND), (171.0, "disarmed", Kind.COMMAND),
     ]
-    assert 30.0 <= path[3][0] <= 30.2 and 60.505 < path[6][0] <= 60.7 and 90.055 < path[10][0] <= 90.25
+    assert 30.0 <= path[3][0] <= 30.2 and 61.5 <= path[6][0] <= 61.7 and 90.055 < path[10][0] <= 90.25
     assert elapsed < 120  # a hang guard only; 36 000 steps take a few seconds on a loaded CI box

@@ -16,6 +16,7 @@ random faults, random and occasionally backwards time steps):
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 import random
 
@@ -214,12 +215,13 @@ def test_step_is_pure(lim, specs):
     pattern=st.lists(st.sampled_from([0.002, 0.005, 0.005, 0.01, 0.02]), min_size=1, max_size=8),
     tau=st.tuples(*[st.floats(-2.0, 2.0)] * 4),
     n_before=st.integers(5, 60),
-    cause=st.sampled_from(["link", "imu", "envelope", "stop", "disarm"]),
+    cause=st.sampled_from(["imu", "envelope", "stop", "disarm"]),
 )
 def test_any_stop_reaches_zero_by_its_deadline_then_settles(lim, pattern, tau, n_before, cause):
-    """Running with arbitrary torques and step lengths, a stop cause at a random
-    time: zero torque by cause time + stop_ramp_s (link/IMU: from their timeout),
-    monotone toward zero meanwhile, and the end state the cause dictates."""
+    """Running with arbitrary torques and step lengths, a ramp-stop cause at a random
+    time: zero torque by cause time + stop_ramp_s (IMU: from its timeout),
+    monotone toward zero meanwhile, and the end state the cause dictates.
+    (Link loss is a controlled stop: the next test.)"""
     sup = S.initial()
     t = 0.0
     axes = False
@@ -245,11 +247,7 @@ def test_any_stop_reaches_zero_by_its_deadline_then_settles(lim, pattern, tau, n
         else:
             if t_freeze is None:
                 t_freeze = t - dt  # the last healthy moment was the step before
-            if cause == "link":
-                inp = SafetyInputs(t=t, link_alive_t=t_freeze, imu_last_valid_t=t, motor_hb_t=(t,) * 4,
-                                   axis_closed_loop=(axes,) * 4, speed=2.0, tau_request=tau)
-                deadline = t_freeze + lim.link_timeout + lim.stop_ramp_s
-            elif cause == "imu":
+            if cause == "imu":
                 inp = SafetyInputs(t=t, link_alive_t=t, imu_last_valid_t=t_freeze, motor_hb_t=(t,) * 4,
                                    axis_closed_loop=(axes,) * 4, speed=2.0, tau_request=tau)
                 deadline = t_freeze + lim.imu_timeout + lim.stop_ramp_s
@@ -267,10 +265,74 @@ def test_any_stop_reaches_zero_by_its_deadline_then_settles(lim, pattern, tau, n
                 assert abs(b) <= abs(a) + EPS or out.state is State.RUNNING
             if t >= deadline - EPS:
                 assert out.tau == (0.0,) * 4
-                want = {"link": State.DISARMED, "imu": State.FAULTED, "envelope": State.FAULTED,
+                want = {"imu": State.FAULTED, "envelope": State.FAULTED,
                         "stop": State.ARMED, "disarm": State.DISARMED}[cause]
                 assert out.state is want
                 assert out.axes_closed_loop == (want is State.ARMED)
                 reached = True
         prev = out.tau
+    assert reached
+
+
+@SETTINGS
+@given(
+    lim=limits,
+    pattern=st.lists(st.sampled_from([0.002, 0.005, 0.005, 0.01, 0.02]), min_size=1, max_size=8),
+    tau=st.tuples(*[st.floats(-2.0, 2.0)] * 4),
+    brake=st.tuples(*[st.floats(-2.0, 2.0)] * 4),
+    n_before=st.integers(5, 60),
+    rest_after=st.sampled_from([0.0, 0.3, 1.0, None]),
+)
+def test_link_loss_controlled_stop_passes_the_controller_then_reaches_zero_by_its_bound(
+        lim, pattern, tau, brake, n_before, rest_after):
+    """Link loss while running, any torques and step lengths: the controller's requests (its stop law,
+    here arbitrary) pass with running's clamp and rate limit until it reports the car at rest (or, if it
+    never does, until controlled_stop_s after the cause); from that hand-over every wheel moves toward
+    zero, zero by hand-over + stop_ramp_s at the latest, and the car ends disarmed with axes idle."""
+    if rest_after is None:
+        lim = dataclasses.replace(lim, controlled_stop_s=1.0)  # the bound decides; 1 s keeps the test short
+    sup = S.initial()
+    t = 0.0
+    axes = False
+    inputs = lambda t, link_t, **kw: SafetyInputs(  # noqa: E731
+        t=t, link_alive_t=link_t, imu_last_valid_t=t, motor_hb_t=(t,) * 4, axis_closed_loop=(axes,) * 4,
+        speed=2.0, **kw)
+    for cmd in (("arm",), (), ("start",)):
+        sup, out = S.step(sup, inputs(t, t, commands=cmd, tau_request=tau), lim)
+        axes = out.axes_closed_loop
+        t += 0.005
+    assert sup.state is State.RUNNING
+    t_freeze = cause = hand_over = None
+    reached = False
+    for i in range(5000):  # bound: at most 1.5 s + 1.2 s after the freeze at >= 2 ms steps is < 1400 steps
+        if hand_over is not None and t > hand_over + lim.stop_ramp_s + 0.02:
+            break
+        dt = pattern[i % len(pattern)]
+        t0, sup0 = t, sup
+        t += dt
+        if i < n_before:
+            sup, out = S.step(sup, inputs(t, t, tau_request=tau), lim)
+            axes = out.axes_closed_loop
+            continue
+        if t_freeze is None:
+            t_freeze = t0
+            cause = t_freeze + lim.link_timeout
+        stopped = rest_after is not None and t >= cause + rest_after and sup0.state is State.STOPPING
+        req = (0.0,) * 4 if stopped else brake
+        sup, out = S.step(sup, inputs(t, t_freeze, tau_request=req, controller_stopped=stopped), lim)
+        axes = out.axes_closed_loop
+        a, b = sup0.tau, out.tau
+        if out.state is State.RUNNING:
+            assert t <= cause + EPS
+        elif out.state is State.STOPPING and sup.stop_controlled:
+            assert hand_over is None and t < cause + lim.controlled_stop_s + EPS
+            assert all(abs(y - x) <= lim.rate_max * dt + EPS and abs(y) <= lim.tau_max for x, y in zip(a, b))
+        else:
+            if hand_over is None:
+                hand_over = t
+                assert stopped or t >= cause + lim.controlled_stop_s - EPS
+            assert all(abs(y) <= abs(x) + EPS for x, y in zip(a, b))  # toward zero from the hand-over
+        if hand_over is not None and t >= hand_over + lim.stop_ramp_s - EPS:
+            assert out.tau == (0.0,) * 4 and out.state is State.DISARMED and not out.axes_closed_loop
+            reached = True
     assert reached

@@ -15,7 +15,10 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
-from typing import Sequence
+from typing import Optional, Sequence
+
+from . import stop_phase
+from .stop_phase import StopParams, StopState
 
 Vec4 = tuple[float, float, float, float]
 
@@ -70,7 +73,8 @@ class Segment:
 
     kind: "accelerate" (speed up straight to u), "pulse" (differential torque
     toward the sign of r until |r| reaches switch_r), "hold" (regulate the
-    equilibrium (u, beta, r) with feedforward tau_star), "stop".
+    equilibrium (u, beta, r) with feedforward tau_star), "stop" (recover, brake
+    to rest, hold, then idle: vehicle_agent/stop_phase.py; duration is its upper bound).
     """
 
     kind: str
@@ -96,6 +100,7 @@ class ControllerParams:
     acc_tau_max: float = 0.4
     pulse: Pulse = field(default_factory=Pulse)
     beta_feedback: bool = False
+    stop: StopParams = field(default_factory=StopParams)  # the stop phase (stop_phase.py)
 
 
 @dataclass(frozen=True)
@@ -116,6 +121,7 @@ class ControllerState:
     u_prev: float = math.nan
     r_prev: float = math.nan
     done: bool = False
+    stop: Optional[StopState] = None  # the stop phase's own state while in a stop segment
 
 
 @dataclass(frozen=True)
@@ -141,6 +147,8 @@ def reference(plan: Plan, s: ControllerState) -> tuple[float, float, float]:
     if seg.kind == "pulse":
         nxt = next((g for g in plan.segments[s.seg:] if g.kind == "hold"), seg)
         return (nxt.u, nxt.beta, nxt.r)
+    if seg.kind == "stop":
+        return (s.stop.ref if s.stop else 0.0, 0.0, 0.0)
     return (seg.u, seg.beta, seg.r)
 
 
@@ -186,6 +194,8 @@ def _advance(plan: Plan, cp: ControllerParams, s: ControllerState, m: Measuremen
         nxt = s.t_seg >= seg.duration
     elif seg.kind == "pulse":
         nxt = s.t_seg >= seg.duration or (m.r * math.copysign(1.0, seg.r) >= (seg.pulse or cp.pulse).switch_r)
+    elif seg.kind == "stop":  # the stop law ends itself at rest; the duration is its bound
+        nxt = s.t_seg >= seg.duration or (s.stop is not None and s.stop.sub == "idle")
     else:
         nxt = s.t_seg >= seg.duration
     if not nxt:
@@ -205,6 +215,9 @@ def step(cp: ControllerParams, plan: Plan, s: ControllerState, m: Measurement, d
         z_u = z_r = 0.0
     else:
         raw, z_u, z_r = _raw_command(cp, plan.segments[s.seg], s, m, dt)
+        if plan.segments[s.seg].kind == "stop":
+            st, raw = stop_phase.step(cp.stop, s.stop, m.u, m.r, m.beta, dt)
+            s = replace(s, stop=st)
     delta = cp.slew * dt
     tau_c = tuple(
         s.tau_c[i] + _sat(_sat(raw[i], cp.tau_max) - s.tau_c[i], delta) for i in range(4)

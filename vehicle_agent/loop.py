@@ -200,6 +200,11 @@ class Agent:
             if not ok:
                 pc.reply(False, why)
                 continue
+            if sv == "stop" and self.plan is not None and self.sup.state == safety.State.RUNNING:
+                # the operator's stop is the manoeuvre's own stop phase, under running's limits; the
+                # supervisor's ramp comes when the controller is done (notes/stopping.md)
+                pc.reply(True, self._enter_stop(t, "operator stop"))
+                continue
             if sv == "start" and self.plan is not None and self.sup.state == safety.State.ARMED:
                 pass
             pending.append((pc, v, sv))
@@ -215,16 +220,23 @@ class Agent:
         self._estimate(m)
 
         # controller
-        running = self.sup.state in (safety.State.RUNNING,) or "start" in verbs
+        controlled = self.sup.state == safety.State.STOPPING and self.sup.stop_controlled
+        running = self.sup.state in (safety.State.RUNNING,) or "start" in verbs or controlled
+        stopped = False
         if self.plan is not None and running:
-            if "stop" in verbs:  # jump to the plan's stop segment
-                self.cs = replace(self.cs, seg=len(self.plan.segments) - 1, t_seg=0.0)
-            beta_m = self.est_out.beta if (self.cp.beta_feedback and self.est_out) else math.nan
+            if controlled:  # the supervisor's controlled stop (link loss): the plan's stop phase brings the car to rest
+                self._enter_stop(t, "supervisor's controlled stop")
+            in_stop = ctl.phase(self.plan, self.cs) == "stop"
+            beta_m = self.est_out.beta if ((self.cp.beta_feedback or in_stop) and self.est_out) else math.nan
             u_c = m.u if math.isfinite(m.u) else 0.0
             r_c = m.r if math.isfinite(m.r) else 0.0
+            sub = self.cs.stop.sub if self.cs.stop else None
             self.cs, tau_req = ctl.step(self.cp, self.plan, self.cs, ctl.Measurement(u_c, r_c, beta_m), self.step_dt)
+            if self.cs.stop and self.cs.stop.sub != sub and sub is not None:
+                self._note(t, f"stop: {sub} -> {self.cs.stop.sub} (u {u_c:.2f} m/s, r {r_c:.2f} rad/s)")
+            stopped = self.cs.done
             if self.cs.done and "stop" not in verbs and self.sup.state == safety.State.RUNNING:
-                verbs.append("stop")  # the manoeuvre is over: ramp out and stay armed
+                verbs.append("stop")  # the manoeuvre is over (the car at rest): zero torque, stay armed
         else:
             tau_req = (0.0, 0.0, 0.0, 0.0)
 
@@ -240,7 +252,7 @@ class Agent:
             axis_closed_loop=tuple([s.closed_loop for s in st]),
             r=m.r, beta_est=beta_s,
             speed=(math.hypot(e.u, e.v) if e is not None else (abs(m.u) if math.isfinite(m.u) else 0.0)),
-            estop=estop_now, estop_source=estop_src, commands=tuple(verbs),
+            estop=estop_now, estop_source=estop_src, commands=tuple(verbs), controller_stopped=stopped,
         )
         self.sup, out = safety.step(self.sup, inp, self.limits)
         self._apply(out, t, estop_now)
@@ -251,6 +263,24 @@ class Agent:
         self.last_out = out
         self.k += 1
         return out
+
+    def _enter_stop(self, t: float, why: str) -> str:
+        """Jump to the plan's stop segment (recover, brake, rest: vehicle_agent/stop_phase.py), once."""
+        plan, cs = self.plan, self.cs
+        if cs.done or ctl.phase(plan, cs) == "stop":
+            return "stop: already in the stop phase"
+        last = max((i for i, g in enumerate(plan.segments) if g.kind == "stop"), default=None)
+        if last is None:  # a plan without a stop phase: done, the supervisor ramps to zero
+            self.cs = replace(cs, done=True)
+            return f"{why}: the plan has no stop phase: ramp to zero torque"
+        self.cs = replace(cs, seg=last, t_seg=0.0, z_u=0.0, z_r=0.0, u_prev=math.nan, r_prev=math.nan, stop=None)
+        text = f"{why}: controlled stop (recover from the drift, brake to rest, hold), then zero torque"
+        self._note(t, text)
+        return text
+
+    def _note(self, t: float, text: str) -> None:
+        self.link.publish(msg.Event(t_ns=self._t_ns(t), seq=self._next_seq("event"), level="info",
+                                    source="controller", text=text))
 
     def _apply(self, out: safety.SafetyOutput, t: float, estop_now: bool) -> None:
         io, drv = self.io, self.io.driver

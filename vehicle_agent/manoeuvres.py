@@ -21,6 +21,7 @@ else:  # pragma: no cover
 
 from . import equilibrium
 from .controller import ControllerParams, Gains, Plan, Pulse, Segment
+from .stop_phase import StopParams
 from .params import SIM, VehicleParams
 
 DEFAULT_PARAMS_FILE = Path(__file__).with_name("controller_params.toml")
@@ -55,7 +56,20 @@ def controller_params(cfg: dict | None = None, p: VehicleParams = SIM) -> Contro
     cfg = cfg or load_params_file()
     c = dict(cfg.get("controller", {}))
     cp = _build(ControllerParams, c, "controller")
-    return replace(cp, tau_max=min(cp.tau_max, p.tau_max))
+    return replace(cp, tau_max=min(cp.tau_max, p.tau_max), stop=stop_params(cfg, p, min(cp.tau_max, p.tau_max)))
+
+
+def stop_params(cfg: dict, p: VehicleParams = SIM, tau_max: float = math.inf) -> StopParams:
+    """[stop] of the parameter file, with m * R_w from the profile; checked against its friction circle."""
+    d = dict(cfg.get("stop", {}))
+    if "mass_rw" in d:
+        raise ParamsError("[stop] mass_rw comes from the vehicle profile (m * Rw), not from the file")
+    sp = _build(StopParams, {**d, "mass_rw": p.m * p.Rw}, "stop")
+    try:
+        sp.check(mu_g=p.mu * p.g, tau_max=tau_max)
+    except ValueError as e:
+        raise ParamsError(str(e)) from None
+    return sp
 
 
 @lru_cache(maxsize=64)

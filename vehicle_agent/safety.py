@@ -29,7 +29,8 @@ axis not in closed loop       -           faulted after   faulted              f
                                           grace, or if it
                                           left it
 NaN/inf torque request        ignored     faulted         faulted (tau=0 now)  ramp ends in faulted
-ground-station link loss      arm refused disarmed        ramp -> disarmed     ramp ends >= disarmed
+ground-station link loss      arm refused disarmed        controlled stop ->   ends >= disarmed
+                                                          disarmed
 IMU stale/jump/checksum burst -           start refused   ramp -> faulted      ramp ends in faulted
 envelope (r, beta, speed)     -           start refused   ramp -> faulted      ramp ends in faulted
 shutdown input                latched     disarmed        disarmed (tau=0 now) disarmed (tau=0 now)
@@ -51,9 +52,12 @@ Why these cells:
   with a ramp (the motors still work; cutting 0.8 N m per wheel instantly in
   a drift is a yaw-moment step) and latch as ``faulted``: the operator must
   look at it and reset.
-* Link loss is about the operator, not the car: ramp down and *disarm*
-  (axes idle), no latch; once the link is back the operator re-arms. While
-  merely armed (zero torque) the car just disarms.
+* Link loss is about the operator, not the car: the agent still trusts its
+  sensors and actuators, so the *controller* brings the car to rest (a
+  controlled stop, below) and the car then *disarms* (axes idle), no latch;
+  once the link is back the operator re-arms. Cutting torque instead would
+  leave the car rolling on at drift speed with nobody watching. While merely
+  armed (zero torque) the car just disarms. (notes/stopping.md: every kind.)
 * Before ``start``, IMU and envelope problems refuse the start rather than
   fault, because nothing is moving yet.
 * ``reset`` only ever leads to ``disarmed`` (the safe state) and only
@@ -66,7 +70,14 @@ Torque shaping (the property tests pin these):
 
 * running: ``|tau| <= tau_max`` per wheel and ``|tau[k]-tau[k-1]| <=
   rate_max * (t[k]-t[k-1])``.
-* stopping: every wheel moves toward zero (never overshooting, never
+* stopping, controlled (link loss): the controller's request passes with the
+  running limits (clamp, rate_max) while it brings the car to rest; it ends
+  when the loop reports ``controller_stopped`` (then a ramp from ~0), when a
+  cause that needs a ramp arrives (IMU, envelope, NaN torque, operator disarm:
+  the ramp below, never back to controlled), or ``controlled_stop_s`` after
+  its cause (then the ramp, so the stop deadline is cause + controlled_stop_s
+  + stop_ramp_s).
+* stopping, ramp: every wheel moves toward zero (never overshooting, never
   growing) at ``rate_max``, *faster only if needed* to reach exactly zero
   by the stop deadline (cause time + ``stop_ramp_s``; for link loss the cause
   time is last heartbeat + ``link_timeout``, not the step that noticed it).
@@ -136,6 +147,7 @@ class Kind:
     ENVELOPE = "envelope"    # |r|, |beta|, speed, or non-finite estimate
     SHUTDOWN = "shutdown"
     STOP_DONE = "stop_done"  # stop ramp reached zero
+    CONTROLLED = "controlled_stop"  # a controlled stop handed over to the ramp (car at rest, or out of time)
 
 
 VERBS: tuple[str, ...] = ("arm", "disarm", "start", "stop", "reset", "estop")
@@ -195,6 +207,10 @@ class SafetyLimits:
                                  lab arena (coast-down of a 7 kg car at ~0.85 g: < 1 m)
     estop_clear_s       0.5 s    a held e-stop button repeats at >= 10 Hz; reset is refused until
                                  the e-stop has been quiet this long
+    controlled_stop_s   6.0 s    a controlled stop (link loss) may last this long from its cause
+                                 before the ramp takes over: the stop phase needs ~2.2 s from a
+                                 2 m/s drift and ~3.5 s from the 4 m/s geofence; the controller's
+                                 own bound (controller_params.toml stop_s) is 5 s
     ==================  =======  ==============================================================
     """
 
@@ -212,6 +228,7 @@ class SafetyLimits:
     beta_min_speed: float = 0.5
     speed_max: float = 4.0
     estop_clear_s: float = 0.5
+    controlled_stop_s: float = 6.0
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -316,6 +333,7 @@ def _inputs_exact(i: "SafetyInputs") -> bool:
             and i.speed.__class__ is float and (lt is None or lt.__class__ is float)
             and (it is None or it.__class__ is float) and n.__class__ is int and n >= 0
             and i.estop.__class__ is bool and i.shutdown.__class__ is bool and i.imu_counter_jump.__class__ is bool
+            and i.controller_stopped.__class__ is bool
             and tau.__class__ is tuple and me.__class__ is tuple and hb.__class__ is tuple and cl.__class__ is tuple
             and cmds.__class__ is tuple and len(tau) == 4 and len(me) == 4 and len(hb) == 4 and len(cl) == 4):
         return False
@@ -360,6 +378,8 @@ class SafetyInputs:
     estop_source        free text for the event reason ("can", "zenoh", ...)
     commands            operator verbs received this step, in arrival order
     shutdown            the agent got SIGINT/SIGTERM: idle the axes now
+    controller_stopped  the controller finished its stop phase (car at rest): a controlled
+                        stop ends now
     """
 
     t: float
@@ -378,6 +398,7 @@ class SafetyInputs:
     estop_source: str = ""
     commands: tuple[str, ...] = ()
     shutdown: bool = False
+    controller_stopped: bool = False
 
     def __post_init__(self) -> None:
         if _inputs_exact(self):
@@ -405,6 +426,7 @@ class SafetyInputs:
         s(self, "estop", bool(self.estop))
         s(self, "shutdown", bool(self.shutdown))
         s(self, "imu_counter_jump", bool(self.imu_counter_jump))
+        s(self, "controller_stopped", bool(self.controller_stopped))
 
 
 @dataclass(frozen=True)
@@ -420,6 +442,7 @@ class SupervisorState:
     stop_target: Optional[State] = None
     stop_kinds: frozenset = frozenset()  # causes already reported for this stop
     stop_reason: Optional[str] = None    # the cause that decided stop_target
+    stop_controlled: bool = False        # the controller's request passes (controlled stop), else the ramp
     checksum_err_t: tuple[float, ...] = ()  # times of the most recent checksum errors
     estop_t: Optional[float] = None      # last time an e-stop was seen
     shutdown: bool = False
@@ -644,7 +667,7 @@ class _Work:
             self.closed_loop_since, self.engaged = None, False
         if to is not State.STOPPING:
             self.stop_deadline, self.stop_target, self.stop_kinds = None, None, frozenset()
-            self.stop_reason = None
+            self.stop_reason, self.stop_controlled = None, False
         if to is State.FAULTED:
             self.fault_reason = reason
         elif to is State.DISARMED:
@@ -654,22 +677,29 @@ class _Work:
         self.events.append(Event(self.now, self.state, self.state, reason, kind, verb))
 
     def begin_stop(self, target: State, deadline: float, reason: str, kind: str,
-                   verb: Optional[str] = None) -> None:
-        """running -> stopping, or tighten an existing stop (worse target, earlier deadline)."""
+                   verb: Optional[str] = None, controlled: bool = False) -> None:
+        """running -> stopping, or tighten an existing stop (worse target, earlier deadline).
+
+        controlled: the cause allows a controlled stop (the controller brings the car to rest;
+        deadline = cause + controlled_stop_s + stop_ramp_s). Only from running: a stop that
+        ramps stays a ramp, and a cause that needs a ramp ends a controlled stop."""
         if self.state is State.RUNNING:
-            self.go(State.STOPPING, f"{reason}; ramp to zero by t={deadline:.3f}, then {target.value}",
-                    kind, verb)
+            how = "controlled stop (the controller brings the car to rest), zero" if controlled else "ramp to zero"
+            self.go(State.STOPPING, f"{reason}; {how} by t={deadline:.3f}, then {target.value}", kind, verb)
             self.stop_target, self.stop_deadline, self.stop_kinds = target, deadline, frozenset({kind})
-            self.stop_reason = reason
+            self.stop_reason, self.stop_controlled = reason, controlled
             return
         assert self.state is State.STOPPING
         worse = _SEVERITY[target] > _SEVERITY[self.stop_target]
         earlier = deadline < self.stop_deadline - _T_EPS
+        ends_control = self.stop_controlled and not controlled
         if worse:
             self.stop_target, self.stop_reason = target, reason
         if earlier:
             self.stop_deadline = deadline
-        if worse or earlier or kind not in self.stop_kinds or verb is not None:
+        if ends_control:
+            self.stop_controlled = False
+        if worse or earlier or ends_control or kind not in self.stop_kinds or verb is not None:
             self.stop_kinds = self.stop_kinds | {kind}
             self.note(f"{reason} while stopping; ends in {self.stop_target.value} "
                       f"by t={self.stop_deadline:.3f}", kind, verb)
@@ -728,8 +758,8 @@ def step(sup: SupervisorState, inp: SafetyInputs, limits: SafetyLimits) -> tuple
     if w.state in (State.ARMED, State.RUNNING) and not _finite4(inp.tau_request):
         w.go(State.FAULTED, f"non-finite torque request {inp.tau_request}", Kind.TORQUE)
     elif w.state is State.STOPPING and not _finite4(inp.tau_request):
-        w.begin_stop(State.FAULTED, w.stop_deadline, f"non-finite torque request {inp.tau_request}",
-                     Kind.TORQUE)
+        w.begin_stop(State.FAULTED, min(w.stop_deadline, t + lim.stop_ramp_s),
+                     f"non-finite torque request {inp.tau_request}", Kind.TORQUE)
 
     # -- conditions that stop with a ramp (running) or disarm (armed).
     link = _link_problem(inp, lim)
@@ -743,7 +773,8 @@ def step(sup: SupervisorState, inp: SafetyInputs, limits: SafetyLimits) -> tuple
         if env is not None:
             w.begin_stop(State.FAULTED, t + lim.stop_ramp_s, env, Kind.ENVELOPE)
         if link is not None:
-            w.begin_stop(State.DISARMED, link[1] + lim.stop_ramp_s, f"link lost: {link[0]}", Kind.LINK)
+            w.begin_stop(State.DISARMED, link[1] + lim.controlled_stop_s + lim.stop_ramp_s,
+                         f"link lost: {link[0]}", Kind.LINK, controlled=True)
 
     # -- operator commands, in arrival order.
     for verb in cmds:
@@ -775,8 +806,20 @@ def step(sup: SupervisorState, inp: SafetyInputs, limits: SafetyLimits) -> tuple
             else:
                 w.note(why, Kind.COMMAND, verb)
 
+    # -- a controlled stop hands over to the ramp: the car is at rest, or it took too long.
+    if w.state is State.STOPPING and w.stop_controlled:
+        if inp.controller_stopped:
+            w.stop_controlled = False
+            w.stop_deadline = min(w.stop_deadline, t + lim.stop_ramp_s)
+            w.note(f"controlled stop done (car at rest): zero by t={w.stop_deadline:.3f}, then "
+                   f"{w.stop_target.value}", Kind.CONTROLLED)
+        elif t >= w.stop_deadline - lim.stop_ramp_s - _T_EPS:
+            w.stop_controlled = False
+            w.note(f"controlled stop not done within {lim.controlled_stop_s:.3f} s of its cause: ramp to zero "
+                   f"by t={w.stop_deadline:.3f}, then {w.stop_target.value}", Kind.CONTROLLED)
+
     # -- output.
-    if w.state is State.RUNNING:
+    if w.state is State.RUNNING or (w.state is State.STOPPING and w.stop_controlled):
         dt = 0.0 if sup.t is None else t - sup.t
         tau = _rate_limited(sup.tau, inp.tau_request, dt, lim)
     elif w.state is State.STOPPING:
@@ -827,7 +870,7 @@ def status(sup: SupervisorState, out: SafetyOutput) -> dict[str, Any]:
     return {
         "state": out.state.value, "tau": list(out.tau), "axes_closed_loop": out.axes_closed_loop,
         "fault_reason": sup.fault_reason, "stop_target": sup.stop_target.value if sup.stop_target else None,
-        "stop_deadline": sup.stop_deadline, "engaged": sup.engaged, "shutdown": sup.shutdown,
+        "stop_deadline": sup.stop_deadline, "stop_controlled": sup.stop_controlled, "engaged": sup.engaged, "shutdown": sup.shutdown,
         "clear_errors": out.clear_errors, "events": [e.to_dict() for e in out.events],
     }
 
