@@ -91,13 +91,18 @@ def table(s: RunSeries, window_s: float = DEFAULT_WINDOW_S) -> dict:
 BETA_MIN_SPEED = 0.5  # m/s: below this beta = atan2(v, u) is undefined noise (a car at rest has any beta)
 
 
+def moving_mask(s: RunSeries) -> np.ndarray:
+    """True where the car moves faster than BETA_MIN_SPEED: where a sideslip means something."""
+    speed = np.hypot(s.u, s.v) if s.v is not None else np.abs(s.u)
+    return speed > BETA_MIN_SPEED
+
+
 def estimator_errors(s: RunSeries, window_s: float = DEFAULT_WINDOW_S) -> dict:
     """beta estimate vs truth, over the whole run (where the estimate exists and the car moves faster
     than BETA_MIN_SPEED) and over the holds."""
     out = {}
     m_hold = hold_mask(s.t, s.phase, window_s)
-    speed = np.hypot(s.u, s.v) if s.v is not None else np.abs(s.u)
-    moving = speed > BETA_MIN_SPEED
+    moving = moving_mask(s)
     for name, est in (("beta_est", s.beta_est), ("beta_int", s.beta_int)):
         if est is None:
             continue

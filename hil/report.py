@@ -48,6 +48,22 @@ def guess_scenario(series) -> Optional[str]:
     return "figure-eight" if (r.min() < 0 < r.max()) else "circle"
 
 
+def sideslip_traces(s) -> dict[str, np.ndarray]:
+    """The sideslip panel's lines in degrees. Truth and estimates are NaN (a gap in the line) where the
+    car is slower than metrics.BETA_MIN_SPEED: beta = atan2(v, u) is undefined near standstill, so the
+    scoring ignores it there and a plot of it would fill -180..180 deg."""
+    moving = metrics.moving_mask(s)
+    deg = lambda x: np.where(moving, np.degrees(x), np.nan)  # noqa: E731
+    out = {"beta truth": deg(s.beta), "beta ref": np.degrees(s.ref_beta)}
+    if getattr(s, "beta_est", None) is not None:
+        out["UKF"] = deg(s.beta_est)
+        if getattr(s, "beta_std", None) is not None:
+            out["UKF lo"], out["UKF hi"] = deg(s.beta_est - 2 * s.beta_std), deg(s.beta_est + 2 * s.beta_std)
+    if getattr(s, "beta_int", None) is not None:
+        out["integrator"] = deg(s.beta_int)
+    return out
+
+
 def plot(series, out: str, title: str = "") -> None:
     import matplotlib
 
@@ -61,17 +77,16 @@ def plot(series, out: str, title: str = "") -> None:
     ax[0].plot(s.t, s.r, label="r")
     ax[0].plot(s.t, s.ref_r, "--", label="r ref")
     ax[0].set_ylabel("yaw rate [rad/s]")
-    ax[1].plot(s.t, np.degrees(s.beta), label="beta truth")
-    ax[1].plot(s.t, np.degrees(s.ref_beta), "--", label="beta ref")
-    if getattr(s, "beta_est", None) is not None:
-        ax[1].plot(s.t, np.degrees(s.beta_est), label="UKF")
-        if getattr(s, "beta_std", None) is not None:
-            lo = np.degrees(s.beta_est - 2 * s.beta_std)
-            hi = np.degrees(s.beta_est + 2 * s.beta_std)
-            ax[1].fill_between(s.t, lo, hi, alpha=0.3, label="UKF 2 sigma")
-    if getattr(s, "beta_int", None) is not None:
-        ax[1].plot(s.t, np.degrees(s.beta_int), label="integrator")
-    ax[1].set_ylabel("sideslip [deg]")
+    tr = sideslip_traces(s)
+    for label, y in tr.items():
+        if label == "beta ref":
+            ax[1].plot(s.t, y, "--", label=label)
+        elif label not in ("UKF lo", "UKF hi"):
+            ax[1].plot(s.t, y, label=label)
+    if "UKF lo" in tr:
+        ax[1].fill_between(s.t, tr["UKF lo"], tr["UKF hi"], where=np.isfinite(tr["UKF lo"]), alpha=0.3,
+                           label="UKF 2 sigma")
+    ax[1].set_ylabel(f"sideslip [deg] (speed > {metrics.BETA_MIN_SPEED:g} m/s)")
     ax[2].plot(s.t, s.u, label="u")
     ax[2].plot(s.t, s.ref_u, "--", label="u ref")
     ax[2].set_ylabel("u [m/s]")
