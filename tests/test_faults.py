@@ -347,14 +347,22 @@ def _check_row(r: fm.Row) -> None:
     assert r.tau_max_after_limit == 0.0
     assert r.tau_max_after_fault > 0.3  # the car was driving when the fault hit
     assert r.final_axes == ("idle" if r.name == "agent-death" else "closed-loop")
+    if r.name in ("link-loss",):  # the controlled stop, from the truth: at rest, no spin (notes/stopping.md)
+        e = r.extra
+        assert e["r_at_stop"] > 2.5  # the supervisor's stop began in the drift
+        assert e["turn_after_stop_deg"] < 45.0  # measured 25.8 deg (the judge's limit: 90)
+        assert e["r_max_after_settle"] < 0.05  # |r| decayed within 1 s of the stop's start
+        assert e["speed_at_zero"] < 0.01 and 1.3 < e["rest_after_cause_s"] < 2.0
 
 
 # per row: (detect_s range, time_to_zero_s range, limit_s) for the shipped limits (link 0.5 s, IMU 50 ms,
-# motor heartbeat 0.1 s, ramp 0.2 s, watchdog 0.2 s), 200 Hz control, 1 kHz plant, 50 Hz ODrive heartbeats.
+# motor heartbeat 0.1 s, ramp 0.2 s, controlled stop 6 s, watchdog 0.2 s), 200 Hz control, 1 kHz plant,
+# 50 Hz ODrive heartbeats.
 # Lockstep is deterministic; ranges only where a number depends on the controller's torque at the fault
 # (ramp length at 5 N m/s) or on the emulators' heartbeat phase.
 EXPECTED = {
-    "link-loss": ((0.5, 0.5), (0.05, 0.201), 0.201),  # last heartbeat at the fault + 0.5 s
+    # last heartbeat at the fault + 0.5 s; a controlled stop: at rest and zero ~2.1 s later, bound 6.2 s
+    "link-loss": ((0.5, 0.5), (1.8, 2.5), 6.201),
     "imu-stale": ((0.05, 0.05), (0.05, 0.201), 0.201),  # last sample at the fault + 50 ms
     "imu-garbage": ((0.015, 0.015), (0.05, 0.201), 0.201),  # 3rd corrupt sample at 200 Hz
     "motor-error:RL": ((0.0, 0.02), (0.001, 0.001), 0.006),  # next heartbeat; then one plant step
@@ -377,7 +385,7 @@ def _check_numbers(r: fm.Row) -> None:
 
 
 def test_matrix_subset_through_the_cli_json(tmp_path):
-    """Two representative rows (a ramped stop with disarm, an immediate e-stop on the bus) via `hil faults`."""
+    """Two representative rows (the controlled stop with disarm, an immediate e-stop on the bus) via `hil faults`."""
     out = io.StringIO()
     ap = fm.argparse.ArgumentParser()
     fm.add_faults_parser(ap.add_subparsers(dest="cmd"))
@@ -392,7 +400,7 @@ def test_matrix_subset_through_the_cli_json(tmp_path):
         _check_row(r)
         _check_numbers(r)
     ll = rows["link-loss"]
-    assert ll.extra["latched_until"] == pytest.approx(7.5)  # disarmed and idle until the operator re-armed
+    assert ll.extra["latched_until"] == pytest.approx(10.0)  # disarmed and idle until the operator re-armed
     assert [x[1:3] for x in ll.replies] == [["arm", True]]
     es = rows["estop-can"]
     assert [x[1:3] for x in es.replies] == [["reset", False], ["reset", True], ["arm", True]]

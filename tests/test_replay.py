@@ -73,11 +73,24 @@ def test_plant_replay_of_golden_log_reproduces_truth(name):
 
 
 def test_fault_log_replays_the_link_loss_stop():
+    """Issue 19: the link-loss stop is the controlled one: from the truth, once the supervisor starts it
+    in the drift, |r| decays, the car turns < 90 deg more and is at rest before the axes idle."""
+    import math
+
     log = golden("fault-link-loss")
     hb = [t for t, v, _ in log.commands if v == "heartbeat"]
     assert max(hb) == 5_600_000_000  # the scenario's heartbeat stopped at the fault
-    states = {s["t_ns"]: s["safety_state"] for s in log.states}
-    assert states[6_100_000_000] == "running" and states[6_105_000_000] == "disarmed"
+    states = {s["t_ns"]: (s["safety_state"], s["phase"]) for s in log.states}
+    assert states[6_100_000_000] == ("running", "hold") and states[6_105_000_000] == ("stopping", "hold")
+    assert states[6_110_000_000] == ("stopping", "stop")  # the controller's stop phase from the next period
+    t_idle = min(t for t, (st, _) in states.items() if t > 6_105_000_000 and st == "disarmed")
+    assert all(states[t][0] == "stopping" for t in states if 6_105_000_000 <= t < t_idle)
+    truth = [d for d in log.truth if 6_105_000_000 <= d["t_ns"] <= t_idle]
+    assert truth[0]["r"] > 2.5  # drifting when the stop began
+    assert max(abs(d["r"]) for d in truth if d["t_ns"] >= 7_105_000_000) < 0.05  # |r| decayed within 1 s
+    assert math.degrees(max(abs(d["psi"] - truth[0]["psi"]) for d in truth)) < 90.0  # measured 25.7
+    assert math.hypot(truth[-1]["u"], truth[-1]["v"]) < 0.05  # at rest when the axes idle
+    assert 1.5e9 < t_idle - 6_105_000_000 < 2.5e9
 
 
 def test_changed_gain_is_reported_as_a_regression(capsys):
@@ -286,7 +299,7 @@ def test_plant_side_faults_are_replayed_on_the_plant(tmp_path):
 
     out = tmp_path / "faults.mcap"
     faults = [parse_fault(s) for s in ("motor-error:RL@1.2", "motor-heartbeat-loss:FR@1.4", "imu-stale@1.9")]
-    LockstepRun(RunConfig(scenario="circle", seed=5, tail_s=0.2, faults=faults,
+    LockstepRun(RunConfig(scenario="circle", seed=5, tail_s=0.2, faults=faults, end_when_over=False,
                           plan_overrides={"accel_s": 1.0, "pulse_s": 0.3, "hold_s": 0.2, "stop_s": 0.3}),
                 out=str(out)).run()
     log = R.open_log(str(out))

@@ -35,12 +35,12 @@ def golden_configs():
     from hil.faults import parse_fault
 
     return {
-        # accelerate 3 s, pulse 1.5 s, hold 1.5 s, stop 1.5 s: 8.8 s with arm/start and tail
-        "circle": RunConfig(scenario="circle", seed=11, plan_overrides={"hold_s": 1.5}),
-        # both holds 0.7 s, a 0.3 s tail: 10.0 s
+        # accelerate 3 s, pulse (to |r| 1.8), hold 2 s, the stop phase to rest (~2.1 s), 0.5 s tail
+        "circle": RunConfig(scenario="circle", seed=11, plan_overrides={"hold_s": 2.0}),
+        # both holds 0.7 s, the stop phase, a 0.3 s tail
         "figure-eight": RunConfig(scenario="figure-eight", seed=12, plan_overrides={"hold_s": 0.7}, tail_s=0.3),
-        # the ground-station heartbeat stops in the hold: the supervisor's link-loss stop, 8.3 s
-        "fault-link-loss": RunConfig(scenario="circle", seed=13, plan_overrides={"hold_s": 1.0},
+        # the ground-station heartbeat stops in the hold: the supervisor's controlled stop from the drift
+        "fault-link-loss": RunConfig(scenario="circle", seed=13, plan_overrides={"hold_s": 2.5},
                                      faults=[parse_fault("link-loss@5.6")]),
     }
 
