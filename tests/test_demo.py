@@ -44,7 +44,7 @@ def test_demo_log_has_every_stream_with_schema_and_no_gaps(demo_run):
         assert np.all(np.diff(seq) == 1), f"{stream}: seq gaps"
         assert np.all(np.diff(t_ns) > 0), f"{stream}: timestamps not monotonic"
     phases = {m["phase"] for _, _, _, m in read_messages(path, topics=[keys.telemetry_key("car0", "state")])}
-    assert {"accelerate", "pulse", "hold", "stop"} <= phases
+    assert {"accelerate", "pulse", "hold", "stop", "idle"} <= phases
     assert (d / "run.rrd").stat().st_size > 10_000
 
 
@@ -57,3 +57,23 @@ def test_demo_drifts_as_the_paper_says(demo_run):
     assert metrics.meets_paper(tab, "circle") == []
     assert tab["beta_est_rmse_deg"] < 1.0
     assert "yaw rate [rad/s]" in out  # the metrics table is printed
+
+
+@pytest.mark.slow
+def test_demo_ends_at_rest_with_axes_idle(demo_run):
+    """Issue 19, judged from the virtual car's truth channel: at rest within STOP_WITHIN_S of the
+    last hold, no reversing, no spin, zero torque; the agent idle, the axes idle after the disarm."""
+    from test_stop_phase import STOP_WITHIN_S, check_ends_at_rest
+
+    d, out = demo_run
+    path = str(d / "run.mcap")
+    states = [m for _, _, _, m in read_messages(path, topics=[keys.telemetry_key("car0", "state")])]
+    t_hold_end = max(m["t_ns"] for m in states if m["phase"] == "hold") / 1e9
+    res = check_ends_at_rest(path, t_hold_end, STOP_WITHIN_S)
+    assert res["t_rest"] > 1.0  # it braked at 2 m/s^2, it did not stop dead
+    after = [m for m in states if m["t_ns"] / 1e9 > t_hold_end]
+    phases = [m["phase"] for m in after]
+    assert phases[0] == "stop" and phases[-1] == "idle" and "hold" not in phases
+    assert "armed" in {m["safety_state"] for m in after}  # the manoeuvre ended armed; the demo then disarmed
+    fb = [m for _, _, _, m in read_messages(path, topics=[keys.telemetry_key("car0", "feedback")])]
+    assert fb[-1]["axis_state"] == [1, 1, 1, 1]  # ODrive AXIS_STATE_IDLE
