@@ -83,7 +83,7 @@ from .faults import FaultInjector, parse_fault
 
 ZERO_EPS = 1e-6  # N m: |tau| at or below this is zero (an idle axis gives exactly 0.0)
 CONTROLLED = frozenset({"link-loss"})  # fault kinds whose stop is the controller's (notes/stopping.md)
-REST_SPEED = 0.05  # m/s: at rest
+REST_SPEED = 0.05  # m/s: at rest (hil.metrics.REST_SPEED)
 MAX_TURN_DEG = 90.0  # a controlled stop out of a drift turns the car less than this after it begins
 R_SETTLED, R_SETTLE_S = 0.2, 1.0  # rad/s, s: |r| below this within this long of the stop's start
 _NS = 1_000_000_000
@@ -352,12 +352,12 @@ def _read_log(path: str, vid: str):
     truth, states, stats = [], [], []
     for topic, _schema, _t, d in read_messages(path, topics=[tk, sk, ck]):
         if topic == tk:
-            truth.append((d["t_ns"], max(abs(x) for x in d["tau"]), d["psi"], d["r"], math.hypot(d["u"], d["v"])))
+            truth.append(d)
         elif topic == sk:
             states.append((d["t_ns"], d["safety_state"]))
         else:
             stats.append((d["t_ns"], sum(d["rx_errors"].values()), dict(d["rx_errors"])))
-    truth.sort()
+    truth.sort(key=lambda d: d["t_ns"])
     return truth, states, stats
 
 
@@ -366,7 +366,7 @@ def _judge(case: Case, run: MatrixRun, path: str, t_fault: float) -> Row:
     fail: list[str] = []
     row = Row(case.name, ", ".join(case.faults), False, fail, t_fault=t_fault)
     motion, states, stats = _read_log(path, run.rc.vehicle_id)
-    truth = [x[:2] for x in motion]
+    truth = [(d["t_ns"], max(abs(x) for x in d["tau"])) for d in motion]
     tf = _ns(inj.history[0].t0) if inj.history else _ns(t_fault)
     after = [(t, m) for t, m in truth if t >= tf]
     if not after:
@@ -449,19 +449,20 @@ def _judge(case: Case, run: MatrixRun, path: str, t_fault: float) -> Row:
 
 def _judge_controlled(motion, states, tc: int, t_zero: int, row: Row) -> None:
     """A controlled stop, from the truth: at rest when the torque goes, no spin on the way."""
+    from .metrics import stop_summary
+
     fail, ex = row.failures, row.extra
     t_stop = next((t for t, st in states if t >= tc - _NS // 10 and st == "stopping"), None)
     if t_stop is None:
         fail.append("the supervisor never started a stop")
         return
-    seg = [x for x in motion if t_stop <= x[0] <= t_zero]
-    psi0, r0 = seg[0][2], seg[0][3]
+    m = stop_summary(motion, t_stop, t_zero, settle_s=R_SETTLE_S, rest_speed=REST_SPEED)
     ex["stop_start"] = t_stop / _NS
-    ex["r_at_stop"] = r0
-    ex["turn_after_stop_deg"] = math.degrees(max(abs(x[2] - psi0) for x in seg))
-    ex["r_max_after_settle"] = max((abs(x[3]) for x in seg if x[0] >= t_stop + _ns(R_SETTLE_S)), default=0.0)
-    ex["speed_at_zero"] = seg[-1][4]
-    ex["rest_after_cause_s"] = next(((x[0] - tc) / _NS for x in seg if x[4] < REST_SPEED), None)
+    ex["r_at_stop"] = m["r_start"]
+    ex["turn_after_stop_deg"] = m["turn_deg"]
+    ex["r_max_after_settle"] = m["r_max_after_settle"]
+    ex["speed_at_zero"] = m["speed_end"]
+    ex["rest_after_cause_s"] = None if m["t_rest_s"] is None else m["t_rest_s"] + (t_stop - tc) / _NS
     if ex["speed_at_zero"] >= REST_SPEED:
         fail.append(f"controlled stop: speed {ex['speed_at_zero']:.3f} m/s when the torque went to zero "
                     f"(>= {REST_SPEED} m/s: not at rest)")
@@ -614,6 +615,14 @@ def format_table(rows: Sequence[Row]) -> str:
                          f"+{e.get('rx_errors_counted')}, {e['periods_in_fuzz']} periods, backlog max "
                          f"{e['agent_backlog_max']}, step wall {e['step_wall_ms_mean']['before']:.2f} -> "
                          f"{e['step_wall_ms_mean']['fuzz']:.2f} ms, metrics {json.dumps(e.get('metrics'))}")
+    for r in rows:
+        e = r.extra
+        if e.get("turn_after_stop_deg") is not None:
+            rest = e.get("rest_after_cause_s")
+            lines.append(f"{r.name}: controlled stop from r {e['r_at_stop']:.2f} rad/s: at rest "
+                         f"{_f(rest)} s after the cause, turned {e['turn_after_stop_deg']:.1f} deg after the stop "
+                         f"began (< {MAX_TURN_DEG:g}), |r| {e['r_max_after_settle']:.3f} rad/s from {R_SETTLE_S:g} s "
+                         f"on, speed {e['speed_at_zero']:.4f} m/s when the torque went")
     for r in rows:
         for f in r.failures:
             lines.append(f"FAIL {r.name}: {f}")

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Optional
 
 import numpy as np
 
@@ -126,3 +127,29 @@ def meets_paper(tab: dict, scenario: str) -> list[str]:
     if not max(tab["torque_max"]) <= 0.1:
         bad.append(f"torque_max {max(tab['torque_max']):.4f} > 0.1")
     return bad
+
+
+REST_SPEED = 0.05  # m/s: a car slower than this is at rest (issue 19)
+
+
+def stop_summary(truth, t_from_ns: int, t_to_ns: Optional[int] = None, settle_s: float = 1.0,
+                 rest_speed: float = REST_SPEED) -> dict:
+    """How a stop went, from truth records (dicts with t_ns, psi, r, u, v: hil/<vid>/truth) in
+    [t_from, t_to]: when the car came to rest, whether it stayed there, how far it turned, whether it
+    reversed, and the largest |r| from settle_s after t_from on."""
+    seg = [d for d in truth if d["t_ns"] >= t_from_ns and (t_to_ns is None or d["t_ns"] <= t_to_ns)]
+    if not seg:
+        raise ValueError("no truth samples in the stop's window")
+    speed = [math.hypot(d["u"], d["v"]) for d in seg]
+    i_rest = next((i for i, v in enumerate(speed) if v < rest_speed), None)
+    t_settle = t_from_ns + int(round(settle_s * 1e9))
+    return {
+        "t_rest_s": None if i_rest is None else (seg[i_rest]["t_ns"] - t_from_ns) / 1e9,
+        "at_rest_for_good": i_rest is not None and max(speed[i_rest:]) < rest_speed,
+        "turn_deg": math.degrees(max(abs(d["psi"] - seg[0]["psi"]) for d in seg)),
+        "r_start": seg[0]["r"],
+        "r_max_after_settle": max((abs(d["r"]) for d in seg if d["t_ns"] >= t_settle), default=0.0),
+        "u_min": min(d["u"] for d in seg),
+        "speed_end": speed[-1],
+    }
+

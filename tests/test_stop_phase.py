@@ -132,17 +132,14 @@ def _states(path):
 def check_ends_at_rest(path, t_from: float, within_s: float = STOP_WITHIN_S) -> dict:
     """From the truth: at rest within within_s of t_from and for good, no reversing, no spin,
     zero torque on every axis at the end."""
-    truth = [d for d in _truth(path) if d["t_ns"] / 1e9 >= t_from - 1e-9]
-    speed = [math.hypot(d["u"], d["v"]) for d in truth]
-    i_rest = next(i for i, v in enumerate(speed) if v < REST)
-    t_rest = truth[i_rest]["t_ns"] / 1e9 - t_from
-    assert t_rest <= within_s, t_rest
-    assert max(speed[i_rest:]) < REST  # and stays at rest
-    assert min(d["u"] for d in truth) > -0.01  # never reverses
-    turn = math.degrees(max(abs(d["psi"] - truth[0]["psi"]) for d in truth))
-    assert turn < 90.0
+    truth = _truth(path)
+    m = metrics.stop_summary(truth, round(t_from * 1e9), rest_speed=REST)
+    assert m["t_rest_s"] is not None and m["t_rest_s"] <= within_s, m
+    assert m["at_rest_for_good"], m
+    assert m["u_min"] > -0.01, m  # never reverses
+    assert m["turn_deg"] < 90.0, m
     assert truth[-1]["tau_cmd"] == [0.0] * 4 and max(abs(x) for x in truth[-1]["tau"]) < 1e-6
-    return {"t_rest": t_rest, "turn_deg": turn}
+    return {"t_rest": m["t_rest_s"], "turn_deg": m["turn_deg"]}
 
 
 def _hold_end(states) -> float:
