@@ -68,6 +68,9 @@ def test_demo_ends_at_rest_with_axes_idle(demo_run):
     d, out = demo_run
     path = str(d / "run.mcap")
     states = [m for _, _, _, m in read_messages(path, topics=[keys.telemetry_key("car0", "state")])]
+    faults = [m for _, _, _, m in read_messages(path, topics=[keys.telemetry_key("car0", "event")])
+              if "-> faulted" in m["text"]]
+    assert not faults, f"the demo faulted, so the car coasts (a stalled real-time loop?): {faults[0]['text']}"
     t_hold_end = max(m["t_ns"] for m in states if m["phase"] == "hold") / 1e9
     res = check_ends_at_rest(path, t_hold_end, STOP_WITHIN_S)
     assert res["t_rest"] > 1.0  # it braked at 2 m/s^2, it did not stop dead

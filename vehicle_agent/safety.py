@@ -13,7 +13,7 @@ States and how to leave them::
     disarmed --arm--> armed --start--> running --stop--> stopping --ramp done--> armed
        ^                |                 |                 |  (target depends on the cause)
        |<--disarm-------+                 +--disarm-------->+ --> disarmed
-       |<------------------------------- link loss (armed: at once; running: ramp) ---------
+       |<--------------------- link loss (armed: at once; running: controlled stop) ---------
        |<--reset-- faulted <-- e-stop / motor / NaN torque / clock (from any state, at once)
                            <-- IMU / envelope (running: after the stop ramp)
 
@@ -79,8 +79,8 @@ Torque shaping (the property tests pin these):
   + stop_ramp_s).
 * stopping, ramp: every wheel moves toward zero (never overshooting, never
   growing) at ``rate_max``, *faster only if needed* to reach exactly zero
-  by the stop deadline (cause time + ``stop_ramp_s``; for link loss the cause
-  time is last heartbeat + ``link_timeout``, not the step that noticed it).
+  by the stop deadline (cause time + ``stop_ramp_s``; for a stale IMU the cause
+  time is its last valid frame + ``imu_timeout``, not the step that noticed it).
   With tau_max=1.2 N m (hardware) and rate_max=5 N m/s a full-scale stop
   needs 6 N m/s, so that is the one place a ramp is steeper than rate_max.
 * immediate faults, e-stop and shutdown: a step to zero in the same step.
