@@ -9,7 +9,9 @@ the same functions (hil.metrics re-exports them).
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+from typing import Optional
 
 import numpy as np
 
@@ -94,13 +96,18 @@ def table(s: RunSeries, window_s: float = DEFAULT_WINDOW_S) -> dict:
 BETA_MIN_SPEED = 0.5  # m/s: below this beta = atan2(v, u) is undefined noise (a car at rest has any beta)
 
 
+def moving_mask(s: RunSeries) -> np.ndarray:
+    """True where the car moves faster than BETA_MIN_SPEED: where a sideslip means something."""
+    speed = np.hypot(s.u, s.v) if s.v is not None else np.abs(s.u)
+    return speed > BETA_MIN_SPEED
+
+
 def estimator_errors(s: RunSeries, window_s: float = DEFAULT_WINDOW_S) -> dict:
     """beta estimate vs truth, over the whole run (where the estimate exists and the car moves faster
     than BETA_MIN_SPEED) and over the holds."""
     out = {}
     m_hold = hold_mask(s.t, s.phase, window_s)
-    speed = np.hypot(s.u, s.v) if s.v is not None else np.abs(s.u)
-    moving = speed > BETA_MIN_SPEED
+    moving = moving_mask(s)
     for name, est in (("beta_est", s.beta_est), ("beta_int", s.beta_int)):
         if est is None:
             continue
@@ -124,3 +131,29 @@ def meets_paper(tab: dict, scenario: str) -> list[str]:
     if not max(tab["torque_max"]) <= 0.1:
         bad.append(f"torque_max {max(tab['torque_max']):.4f} > 0.1")
     return bad
+
+
+REST_SPEED = 0.05  # m/s: a car slower than this is at rest (issue 19)
+
+
+def stop_summary(truth, t_from_ns: int, t_to_ns: Optional[int] = None, settle_s: float = 1.0,
+                 rest_speed: float = REST_SPEED) -> dict:
+    """How a stop went, from truth records (dicts with t_ns, psi, r, u, v: hil/<vid>/truth) in
+    [t_from, t_to]: when the car came to rest, whether it stayed there, how far it turned, whether it
+    reversed, and the largest |r| from settle_s after t_from on."""
+    seg = [d for d in truth if d["t_ns"] >= t_from_ns and (t_to_ns is None or d["t_ns"] <= t_to_ns)]
+    if not seg:
+        raise ValueError("no truth samples in the stop's window")
+    speed = [math.hypot(d["u"], d["v"]) for d in seg]
+    i_rest = next((i for i, v in enumerate(speed) if v < rest_speed), None)
+    t_settle = t_from_ns + int(round(settle_s * 1e9))
+    return {
+        "t_rest_s": None if i_rest is None else (seg[i_rest]["t_ns"] - t_from_ns) / 1e9,
+        "at_rest_for_good": i_rest is not None and max(speed[i_rest:]) < rest_speed,
+        "turn_deg": math.degrees(max(abs(d["psi"] - seg[0]["psi"]) for d in seg)),
+        "r_start": seg[0]["r"],
+        "r_max_after_settle": max((abs(d["r"]) for d in seg if d["t_ns"] >= t_settle), default=0.0),
+        "u_min": min(d["u"] for d in seg),
+        "speed_end": speed[-1],
+    }
+

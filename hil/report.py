@@ -3,6 +3,6 @@
 `hil report` and `ground-station report` run the same code; it lives with
 the rest of the log analysis in ground_station/ (DESIGN.md).
 """
-from ground_station.report import WHEELS, format_table, guess_scenario, plot, report
+from ground_station.report import WHEELS, format_table, guess_scenario, plot, report, sideslip_traces
 
-__all__ = ["WHEELS", "format_table", "guess_scenario", "plot", "report"]
+__all__ = ["WHEELS", "format_table", "guess_scenario", "plot", "report", "sideslip_traces"]
