@@ -256,9 +256,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     from .fault_matrix import add_faults_parser
     from .replay import add_replay_parser
+    from .sweep.cli import add_sweep_parser
 
     add_replay_parser(sub)
     add_faults_parser(sub)
+    add_sweep_parser(sub)
     return ap
 
 

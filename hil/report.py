@@ -96,11 +96,17 @@ def plot(series, out: str, title: str = "") -> None:
     plt.close(fig)
 
 
+def run_table(s, window_s: float = metrics.DEFAULT_WINDOW_S) -> dict:
+    """The object `hil report --json` prints, from a loaded RunSeries (hil sweep scores a run it has loaded)."""
+    tab = metrics.table(s, window_s)
+    tab.update(metrics.estimator_errors(s, window_s))
+    return tab
+
+
 def report(path: str, window_s: float = metrics.DEFAULT_WINDOW_S, as_json: bool = False,
            plot_out: Optional[str] = None, vehicle_id: Optional[str] = None) -> tuple[str, dict]:
     s = load_series(path, vehicle_id)
-    tab = metrics.table(s, window_s)
-    tab.update(metrics.estimator_errors(s, window_s))
+    tab = run_table(s, window_s)
     scen = guess_scenario(s)
     if plot_out:
         plot(s, plot_out, title=f"{path} ({scen or 'unknown'})")
