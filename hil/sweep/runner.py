@@ -9,7 +9,9 @@ task failure but a result (its row has `error` set). Tasks are kept in
 flight a bounded number at a time: results come back as they finish, and a
 Ctrl-C has little to cancel.
 
-Local Ray listens on loopback only and without a dashboard. Ray's usage
+A local Ray runs without a dashboard and talks over loopback only (LOOPBACK_IP;
+Ray 2.61's GCS and raylet still bind the wildcard address, which token
+authentication guards). Ray's usage
 statistics are off unless the caller turned them on. Token authentication
 is Ray's own (on by default since Ray 2.61): a local Ray gets a fresh token
 held in this process's environment only, and a cluster is joined with its
@@ -21,9 +23,14 @@ from __future__ import annotations
 import logging
 import os
 import socket
+import sys
 from dataclasses import dataclass
 from typing import Callable, Iterable, Optional
 
+# Ray turns 127.0.0.1 (and localhost) into the host's outward address ("reachable from other nodes");
+# any other address of the loopback net it keeps, so a local Ray advertises this one and talks over lo.
+# (On macOS and Windows Ray stays on 127.0.0.1 by itself.)
+LOOPBACK_IP = "127.0.0.2"
 MAX_RETRIES = 3  # Ray's retries of a task whose worker died
 PROBE_TIMEOUT_S = 3.0
 
@@ -83,7 +90,8 @@ def connect(address: Optional[str] = None, workers: Optional[int] = None) -> Clu
         if address is None:
             n = workers or os.cpu_count() or 1
             _ephemeral_token()
-            ray.init(address="local", num_cpus=n, _node_ip_address="127.0.0.1", **kw)
+            ip = {"_node_ip_address": LOOPBACK_IP} if sys.platform.startswith("linux") else {}
+            ray.init(address="local", num_cpus=n, **ip, **kw)
         else:
             ray.init(address=address, **kw)
     except Exception as e:  # noqa: BLE001 -- Ray raises many kinds (ConnectionError, AuthenticationError, ...)
