@@ -86,9 +86,9 @@ def stable(rows: list[dict]) -> list[dict]:
 
 # ------------------------------------------------------------------ bad input: one line, exit 2 / 1
 
-@pytest.mark.parametrize("text,why", [("mu=abc", "NAME=LO:HI"), ("mu=1:0.5", "LO must be below HI"),
+@pytest.mark.parametrize("text,why", [("mu=abc", "not a number"), ("mu=1:0.5", "LO must be below HI"),
                                       ("mu=a:1", "not a number"), ("grip=0.7:1", "unknown vehicle parameter"),
-                                      ("mu=0.8", "NAME=LO:HI"), ("mu=-1:1", "out of range"),
+                                      ("mu=0.8", "NAME=LO:HI"), ("mu=-1:1", "out of range"), ("mu", "NAME=LO:HI"),
                                       ("mu=0.7:inf", "finite")])
 def test_bad_range_is_a_param_error(text, why):
     with pytest.raises(ParamError, match=why):
@@ -313,25 +313,44 @@ def test_same_spec_gives_identical_rows(ray_env, local_campaign, tmp_path):
 
 
 @pytest.mark.slow
-def test_resume_does_no_work_twice_and_a_killed_worker_is_retried(ray_env, local_campaign, tmp_path):
+def test_resume_does_no_work_twice_after_ctrl_c_and_a_killed_worker_is_retried(ray_env, local_campaign, tmp_path):
     d, _ = local_campaign
     before = (d / "runs.csv").read_bytes()
     out = hil_sweep(ray_env, *SWEEP, "--out", str(d))  # all done: no Ray, no run
     assert out.returncode == 0 and "(3 done, 0 to run)" in out.stderr and "Ray:" not in out.stderr, out.stderr
     assert (d / "runs.csv").read_bytes() == before
-    # a copy that lost its last row, resumed while the first task's worker process is killed
-    c = tmp_path / "c"
-    shutil.copytree(d, c)
-    lines = before.decode().splitlines(keepends=True)
-    (c / "runs.csv").write_text("".join(lines[:-1]))
+    # a longer campaign over the same ranges (Sobol: its first 3 runs are the 3 above), Ctrl-C after its first row
+    longer = [*SWEEP[:2], "12", *SWEEP[3:], "--workers", "1", "--out", str(tmp_path / "c")]
+    csv_path = tmp_path / "c" / "runs.csv"
+    p = subprocess.Popen([sys.executable, "-m", "hil.cli", "sweep", *longer], env=ray_env, cwd=ROOT, text=True,
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # a shell's & ignores it
+    try:
+        t_end = time.monotonic() + 180
+        while time.monotonic() < t_end and p.poll() is None:
+            if csv_path.exists() and csv_path.read_text().count("\n") >= 2:  # header + one finished run
+                break
+            time.sleep(0.05)
+        p.send_signal(signal.SIGINT)
+        _, err = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 130 and "interrupted" in err, err
+    cut = read_rows(tmp_path / "c")
+    assert 1 <= len(cut) < 12 and len({r["key"] for r in cut}) == len(cut)  # whole rows, each run once
+    assert csv_path.read_text().endswith("\n")
+    # resumed while the first task's worker process is killed: Ray retries it
     marker = tmp_path / "killed"
-    out = hil_sweep(dict(ray_env, HIL_SWEEP_TEST_KILL_ONCE=str(marker)), *SWEEP, "--workers", "1", "--out", str(c))
+    out = hil_sweep(dict(ray_env, HIL_SWEEP_TEST_KILL_ONCE=str(marker)), *longer)
     assert out.returncode == 0, out.stderr
-    assert "(2 done, 1 to run)" in out.stderr
+    assert f"({len(cut)} done, {12 - len(cut)} to run)" in out.stderr
     assert marker.exists() and int(marker.read_text()) > 0  # a worker process really died mid-task
-    rows = read_rows(c)
-    assert len(rows) == 3 and len({r["key"] for r in rows}) == 3  # each run exactly once
-    assert stable(rows) == stable(read_rows(d))  # and the retried run is the same run
+    rows = read_rows(tmp_path / "c")
+    assert len(rows) == 12 and len({r["key"] for r in rows}) == 12  # each run exactly once
+    first = read_rows(d)
+    keys = {r["key"] for r in first}
+    assert stable([r for r in rows if r["key"] in keys]) == stable(first)  # the first campaign's runs, bit for bit
 
 
 # ------------------------------------------------------------------ real Ray: a two-node cluster here

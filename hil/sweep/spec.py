@@ -19,7 +19,7 @@ import warnings
 from dataclasses import dataclass, field
 from typing import Optional
 
-from vehicle_agent.params import FIELDS, ParamError, check_field, field_names
+from vehicle_agent.params import FIELDS, ParamError, check_field, field_names, parse_assignment
 
 SCENARIOS = ("circle", "figure-eight")
 RUNNERS = ("run", "sim")  # hil run (lockstep over CAN) or hil sim (no CAN)
@@ -47,24 +47,19 @@ class ParamRange:
 
 
 def parse_range(text: str) -> ParamRange:
-    """'mu=0.7:1.0' -> ParamRange('mu', 0.7, 1.0); ParamError (one line) for anything else."""
+    """'mu=0.7:1.0' -> ParamRange('mu', 0.7, 1.0); ParamError (one line) for anything else.
+
+    Each end goes through parse_assignment, so names and values are checked exactly as `--plant` checks them.
+    """
     name, sep, rng = text.partition("=")
-    name = name.strip()
     if not sep:
         raise ParamError(f"{text!r}: expected NAME=LO:HI with NAME one of {field_names()}")
-    if name not in FIELDS:
-        raise ParamError(f"unknown vehicle parameter {name!r}; valid: {field_names()}")
     lo_s, colon, hi_s = rng.partition(":")
+    name, lo = parse_assignment(f"{name}={lo_s}")
     if not colon:
         raise ParamError(f"{text!r}: expected a range NAME=LO:HI, e.g. {name}=0.7:1.0 (a fixed value is "
                          f"--plant in hil run)")
-    ends = []
-    for s in (lo_s, hi_s):
-        try:
-            ends.append(float(s))
-        except ValueError:
-            raise ParamError(f"{name}={rng!r}: {s.strip()!r} is not a number") from None
-    lo, hi = (check_field(name, v) for v in ends)
+    _, hi = parse_assignment(f"{name}={hi_s}")
     if not lo < hi:
         raise ParamError(f"{name}={rng!r}: LO must be below HI")
     return ParamRange(name, lo, hi)

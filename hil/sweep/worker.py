@@ -94,10 +94,10 @@ def score(path: str, scenario: str) -> tuple[dict, bool, str, str]:
 def execute(spec: dict, keep: str = "fail") -> dict:
     """Fly and score one run; a run that raises is a result too (error set, pass False), never a lost task.
 
-    Returns {key, report, pass, capture, error, node, wall_s, log}: log is the MCAP's bytes when kept
+    Returns {key, report, pass, capture, error, node, wall_s, cpu_s, log}: log is the MCAP's bytes when kept
     (keep 'all', or 'fail' and the run did not pass), else None.
     """
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     _test_kill_hook()
     fd, path = tempfile.mkstemp(prefix=f"hil-sweep-{spec['key']}-", suffix=".mcap")
     os.close(fd)
@@ -121,4 +121,4 @@ def execute(spec: dict, keep: str = "fail") -> dict:
         except OSError:
             pass
     return {"key": spec["key"], "report": tab, "pass": ok, "capture": cap, "error": err, "node": _node_id(),
-            "wall_s": time.perf_counter() - t0, "log": log}
+            "wall_s": time.perf_counter() - t0, "cpu_s": time.process_time() - c0, "log": log}
