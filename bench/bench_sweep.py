@@ -16,7 +16,9 @@ much as us, so CPU time is reported too, which load hardly changes: per run insi
 (time.process_time in the worker vs in this process), and of every process of the campaign (this
 process and all its descendants: the driver, Ray's daemons and workers, from /proc). From those, Ray's
 CPU overhead per run, and the 2-worker ceiling on two idle cores: 2 x task CPU / all CPU per run with
-two workers busy. The load average is printed alongside.
+two workers busy. As a control, each repeat also times a fixed pure-Python loop, 1 process alone
+against 2 at once: what the machine itself gives for a second process at that moment. The load
+average is printed alongside.
 """
 from __future__ import annotations
 
@@ -74,6 +76,24 @@ def _batch(batch: list[dict]) -> tuple[float, float]:
     return (time.perf_counter() - t0) / len(batch), (time.process_time() - c0) / len(batch)
 
 
+def _spin(n: int = 4_000_000) -> float:
+    """The machine's own scaling control: a fixed pure-Python loop (no I/O, no Ray)."""
+    x = 0
+    for i in range(n):
+        x += i * i
+    return float(x % 7)
+
+
+def machine_scaling(pool2) -> float:
+    """Throughput of 2 copies of _spin at once over 1 copy alone (2.0 on two idle cores)."""
+    t0 = time.perf_counter()
+    pool2.apply(_spin)
+    one = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    pool2.map(_spin, [4_000_000, 4_000_000], chunksize=1)
+    return 2 * one / (time.perf_counter() - t0)
+
+
 def in_process(pool, batch: list[dict]) -> tuple[float, float, float]:
     """(wall, CPU in the run's process, CPU of the whole process tree incl. an idle local Ray) seconds per run.
 
@@ -109,6 +129,7 @@ def main(argv=None) -> int:
     batch = specs(a.runs, a.hold, a.runner)
     warm = specs(4, a.hold, a.runner, offset=a.runs)
     pool = multiprocessing.get_context("spawn").Pool(1)
+    pool2 = multiprocessing.get_context("spawn").Pool(2)
     in_process(pool, warm[:1])
     # Ray starts its workers 15 nice levels below the raylet; for a side-by-side comparison they run at this
     # process's priority (on a shared machine nice 19 vs the others' 10 would measure the scheduler, not Ray)
@@ -116,7 +137,7 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     cl = runner.connect(None, 2)
     res: dict[str, list[float]] = {k: [] for k in ("in-process", "ray-1", "ray-2", "cpu-in", "cpu-ray", "tree-in",
-                                                   "tree-1", "tree-2")}
+                                                   "tree-1", "tree-2", "machine")}
     try:
         runner.run_tasks(warm, "none", lambda s, r: None, in_flight=4)  # both workers import and fly once
         cold = time.perf_counter() - t0
@@ -125,15 +146,17 @@ def main(argv=None) -> int:
             w_in, c_in, t_in = in_process(pool, batch)
             w1, c_ray, t1 = on_ray(batch, 1)
             w2, _, t2 = on_ray(batch, 4)
+            ms = machine_scaling(pool2)
             for key, v in (("in-process", w_in), ("ray-1", w1), ("ray-2", w2), ("cpu-in", c_in), ("cpu-ray", c_ray),
-                           ("tree-in", t_in), ("tree-1", t1), ("tree-2", t2)):
+                           ("tree-in", t_in), ("tree-1", t1), ("tree-2", t2), ("machine", ms)):
                 res[key].append(v)
             print(f"  repeat {k + 1}: s/run in-process {w_in:.3f}, ray-1 {w1:.3f}, ray-2 {w2:.3f}; CPU s/run "
                   f"in-process {c_in:.3f}, in a task {c_ray:.3f}; all processes {t_in:.3f} / {t1:.3f} / {t2:.3f}; "
-                  f"load {os.getloadavg()[0]:.2f}", flush=True)
+                  f"machine 2/1 {ms:.2f}x; load {os.getloadavg()[0]:.2f}", flush=True)
     finally:
         runner.disconnect()
         pool.terminate()
+        pool2.terminate()
     med = {k: statistics.median(v) for k, v in res.items()}
     speedup = statistics.median(r1 / r2 for r1, r2 in zip(res["ray-1"], res["ray-2"]))
     overhead = statistics.median(r1 / ip - 1 for r1, ip in zip(res["ray-1"], res["in-process"]))
@@ -143,6 +166,7 @@ def main(argv=None) -> int:
     for k in ("in-process", "ray-1", "ray-2"):
         print(f"| {k} | {med[k]:.3f} | {60 / med[k]:.1f} |")
     print(f"throughput 2 workers / 1 worker: {speedup:.2f}x (median of per-repeat ratios; goal >= 1.6x)")
+    print(f"the machine's own 2-process / 1-process scaling (pure-Python loop, same moments): {med['machine']:.2f}x")
     print(f"per-task overhead, 1 worker vs in-process: {overhead:+.1%} (median of per-repeat ratios; goal <= 10 %)")
     cpu_over = statistics.median(a / b - 1 for a, b in zip(res["tree-1"], res["tree-in"]))
     ceiling = statistics.median(2 * c / t for c, t in zip(res["cpu-ray"], res["tree-2"]))

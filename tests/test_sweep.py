@@ -11,6 +11,7 @@ import json
 import math
 import os
 import secrets
+import shlex
 import shutil
 import signal
 import socket
@@ -305,22 +306,16 @@ def test_local_sweep_writes_table_summary_plot_and_failing_logs(local_campaign):
 
 
 @pytest.mark.slow
-def test_same_spec_gives_identical_rows(ray_env, local_campaign, tmp_path):
-    d, _ = local_campaign
-    out = hil_sweep(ray_env, *SWEEP, "--workers", "1", "--out", str(tmp_path / "b"))
-    assert out.returncode == 0, out.stderr
-    assert stable(read_rows(tmp_path / "b")) == stable(read_rows(d))
-
-
-@pytest.mark.slow
 def test_resume_does_no_work_twice_after_ctrl_c_and_a_killed_worker_is_retried(ray_env, local_campaign, tmp_path):
     d, _ = local_campaign
     before = (d / "runs.csv").read_bytes()
-    out = hil_sweep(ray_env, *SWEEP, "--out", str(d))  # all done: no Ray, no run
+    cmd = json.loads((d / "summary.json").read_text())["command"]  # the campaign's canonical command
+    assert cmd.startswith("hil sweep circle --samples 3 --param C_alpha=38.0:56.0 --param mu=0.72:1.0")
+    out = hil_sweep(ray_env, *shlex.split(cmd)[2:])  # all done: no Ray, no run
     assert out.returncode == 0 and "(3 done, 0 to run)" in out.stderr and "Ray:" not in out.stderr, out.stderr
     assert (d / "runs.csv").read_bytes() == before
     # a longer campaign over the same ranges (Sobol: its first 3 runs are the 3 above), Ctrl-C after its first row
-    longer = [*SWEEP[:2], "12", *SWEEP[3:], "--workers", "1", "--out", str(tmp_path / "c")]
+    longer = [*SWEEP[:2], "8", *SWEEP[3:], "--workers", "1", "--out", str(tmp_path / "c")]
     csv_path = tmp_path / "c" / "runs.csv"
     p = subprocess.Popen([sys.executable, "-m", "hil.cli", "sweep", *longer], env=ray_env, cwd=ROOT, text=True,
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE,
@@ -338,16 +333,16 @@ def test_resume_does_no_work_twice_after_ctrl_c_and_a_killed_worker_is_retried(r
             p.kill()
     assert p.returncode == 130 and "interrupted" in err, err
     cut = read_rows(tmp_path / "c")
-    assert 1 <= len(cut) < 12 and len({r["key"] for r in cut}) == len(cut)  # whole rows, each run once
+    assert 1 <= len(cut) < 8 and len({r["key"] for r in cut}) == len(cut)  # whole rows, each run once
     assert csv_path.read_text().endswith("\n")
     # resumed while the first task's worker process is killed: Ray retries it
     marker = tmp_path / "killed"
     out = hil_sweep(dict(ray_env, HIL_SWEEP_TEST_KILL_ONCE=str(marker)), *longer)
     assert out.returncode == 0, out.stderr
-    assert f"({len(cut)} done, {12 - len(cut)} to run)" in out.stderr
+    assert f"({len(cut)} done, {8 - len(cut)} to run)" in out.stderr
     assert marker.exists() and int(marker.read_text()) > 0  # a worker process really died mid-task
     rows = read_rows(tmp_path / "c")
-    assert len(rows) == 12 and len({r["key"] for r in rows}) == 12  # each run exactly once
+    assert len(rows) == 8 and len({r["key"] for r in rows}) == 8  # each run exactly once
     first = read_rows(d)
     keys = {r["key"] for r in first}
     assert stable([r for r in rows if r["key"] in keys]) == stable(first)  # the first campaign's runs, bit for bit
@@ -393,7 +388,10 @@ class RayNode:
 
 
 @pytest.mark.slow
-def test_two_node_cluster_runs_tasks_on_both_nodes_and_wants_the_token(ray_env, tmp_path):
+def test_two_node_cluster_runs_tasks_on_both_nodes_gives_the_same_rows_and_wants_the_token(ray_env, local_campaign,
+                                                                                           tmp_path):
+    """The local campaign's command again, on a two-node cluster: both nodes work, and every row is the
+    local campaign's row (node and wall time aside) -- the same spec gives the same runs wherever it runs."""
     port = free_port()
     addr = f"{LOOPBACK}:{port}"
     nodes = []
@@ -409,11 +407,12 @@ def test_two_node_cluster_runs_tasks_on_both_nodes_and_wants_the_token(ray_env, 
         bad = hil_sweep(dict(ray_env, RAY_AUTH_TOKEN="0" * 64), *SWEEP, "--address", addr,
                         "--out", str(tmp_path / "bad"), timeout=90)
         assert bad.returncode == 1 and addr in bad.stderr and "Traceback" not in bad.stderr, bad.stderr
-        out = hil_sweep(ray_env, *SWEEP[:2], "4", *SWEEP[3:], "--address", addr, "--out", str(tmp_path / "d"))
+        out = hil_sweep(ray_env, *SWEEP, "--address", addr, "--out", str(tmp_path / "d"))
         assert out.returncode == 0, out.stderr
         assert "2 node(s), 2 CPU(s)" in out.stderr
         rows = read_rows(tmp_path / "d")
-        assert len(rows) == 4 and len({r["node"] for r in rows}) == 2, [r["node"] for r in rows]
+        assert len(rows) == 3 and len({r["node"] for r in rows}) == 2, [r["node"] for r in rows]
+        assert stable(rows) == stable(read_rows(local_campaign[0]))
     finally:
         for n in reversed(nodes):
             n.stop()

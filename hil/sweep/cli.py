@@ -101,7 +101,8 @@ def add_sweep_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--fault", type=_fault_arg, action="append", default=[], metavar="KIND[:WHEEL]@T[+DURATION]",
                    help="inject this fault into every run (repeatable; the syntax of hil run --fault)")
     p.add_argument("--keep", choices=KEEPS, default="fail",
-                   help="MCAP logs to keep in DIR/logs: fail (default: runs that did not pass), all, none")
+                   help="MCAP logs to keep in DIR/logs: fail (default: runs that did not pass), all, none; a "
+                   "--runner run log reruns with `hil replay LOG --closed-loop`, a sim log is for `hil report`")
     p.add_argument("--address", type=_address_arg, default=None, metavar="auto|HOST:PORT",
                    help="join this Ray cluster (default: start a local Ray on this machine's cores)")
     p.add_argument("--workers", type=_count_arg("--workers"), default=None, metavar="W",
@@ -135,7 +136,14 @@ class Progress:
         if total and self.stream.isatty():
             from tqdm import tqdm
 
-            self.bar = tqdm(total=total, unit="run", file=self.stream, dynamic_ncols=True, smoothing=0.1)
+            try:
+                cols = os.get_terminal_size(self.stream.fileno()).columns
+            except (OSError, ValueError):
+                cols = 0
+            # a pty without a size (0 x 0) would hide the bar: a fixed size then
+            fixed = {} if cols > 0 else {"ncols": 100, "nrows": 24}
+            self.bar = tqdm(total=total, unit="run", file=self.stream, dynamic_ncols=cols > 0, smoothing=0.1,
+                            **fixed)
 
     def update(self, ok: bool) -> None:
         self.n += 1
@@ -181,6 +189,20 @@ def make_row(spec: dict, res: dict, out: Optional[str] = None) -> dict:
             "error": res["error"], "node": res["node"], "wall_s": res["wall_s"], "log": rel}
 
 
+def command_line(a, sw: SweepSpec) -> str:
+    """The campaign as one command (summary.json), canonical: the same runs whatever the flags' order."""
+    parts = ["hil", "sweep", sw.scenario, "--samples", str(sw.samples)]
+    parts += [f"--param {p.name}={p.lo!r}:{p.hi!r}" for p in sw.ordered]
+    for flag, val, default in (("--seeds", sw.seeds, 1), ("--runner", sw.runner, "run"), ("--hold", sw.hold_s, None),
+                               ("--imu", sw.imu, "default"), ("--controller", sw.controller, None),
+                               ("--design", sw.design, "sobol"), ("--design-seed", sw.design_seed, 0),
+                               ("--keep", a.keep, "fail")):
+        if val != default:
+            parts.append(f"{flag} {val}")
+    parts += [f"--fault {f}" for f in sw.faults]
+    return " ".join([*parts, "--out", a.out])
+
+
 def cmd_sweep(a) -> int:
     try:
         sw = SweepSpec(scenario=a.scenario, params=tuple(a.param), samples=a.samples, seeds=a.seeds,
@@ -212,6 +234,10 @@ def cmd_sweep(a) -> int:
     except (TableError, OSError) as e:
         return _usage(str(e))
     todo = [r.to_dict() for r in runs if r.key not in table]
+    foreign = len(table.rows) - (len(runs) - len(todo))
+    if foreign:
+        print(f"hil sweep: {foreign} rows of {a.out}/runs.csv are not runs of this campaign: kept, not summarised",
+              file=sys.stderr)
     print(f"hil sweep {a.scenario}: {a.samples} samples x {a.seeds} seeds = {len(runs)} runs over "
           f"{', '.join(sw.names)} ({len(runs) - len(todo)} done, {len(todo)} to run) -> {a.out}", file=sys.stderr)
     status, lost, cluster = 0, [], None
@@ -248,7 +274,7 @@ def cmd_sweep(a) -> int:
         status = 1
     rows = [table.rows[r.key] for r in runs if r.key in table]
     summary = summarize(rows, sw.names, sw.describe(), expected=len(runs))
-    summary["command"] = " ".join(["hil", "sweep", *sys.argv[2:]]) if sys.argv[1:2] == ["sweep"] else None
+    summary["command"] = command_line(a, sw)
     write_summary(os.path.join(a.out, "summary.json"), summary)
     plot(os.path.join(a.out, "sweep.png"), rows, sw.names, summary, title=f"hil sweep {a.scenario}")
     lo, hi = summary["pass_rate_wilson95"]
