@@ -95,8 +95,8 @@ def connect(address: Optional[str] = None, workers: Optional[int] = None) -> Clu
         else:
             ray.init(address=address, **kw)
     except Exception as e:  # noqa: BLE001 -- Ray raises many kinds (ConnectionError, AuthenticationError, ...)
-        where = "a local Ray" if address is None else f"the Ray cluster at {address}"
-        raise ClusterError(f"cannot start {where}: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"
+        what = "start a local Ray" if address is None else f"join the Ray cluster at {address}"
+        raise ClusterError(f"cannot {what}: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"
                            ) from None
     res = ray.cluster_resources()
     nodes = sum(1 for n in ray.nodes() if n.get("Alive"))
