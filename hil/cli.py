@@ -124,7 +124,7 @@ def cmd_run(a) -> int:
         if not ok:
             print(f"  command {verb} refused: {why}", file=sys.stderr)
     if not a.quiet:
-        print(report(a.out)[0])
+        print(report(a.out)[0] if a.scenario != "sysid" else f"identification log {a.out}: fit it with hil fit {a.out}")
     return 0
 
 
@@ -191,7 +191,8 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Run a manoeuvre with the vehicle agent's control loop and the emulated motor "
                        "controllers and IMU exchanging real CAN frames on an in-process bus, on one simulated "
                        "clock. Logs truth, telemetry and every CAN frame to MCAP; prints the paper's table.")
-    p.add_argument("scenario", choices=["circle", "figure-eight"], help="manoeuvre to fly")
+    p.add_argument("scenario", choices=["circle", "figure-eight", "sysid"],
+                   help="manoeuvre to fly (sysid: the identification manoeuvre for hil fit)")
     p.add_argument("--seed", type=int, default=0, help="noise seed (same seed -> byte-identical log)")
     p.add_argument("--out", default="run.mcap", help="MCAP log to write (default run.mcap)")
     p.add_argument("--vehicle", default="car0", help="vehicle id (default car0)")
@@ -217,7 +218,8 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Run plant + emulators + vehicle agent in this process on a python-can virtual "
                        "bus, a ground-station process recording MCAP and streaming to Rerun over loopback Zenoh, "
                        "command the manoeuvre over Zenoh, stop cleanly and print the paper's table.")
-    p.add_argument("--manoeuvre", choices=["circle", "figure-eight"], default="figure-eight", help="what to fly")
+    p.add_argument("--manoeuvre", choices=["circle", "figure-eight", "sysid"], default="figure-eight",
+                   help="what to fly (sysid: the identification manoeuvre for hil fit)")
     p.add_argument("--duration", type=float, default=40.0, help="longest time to wait for the manoeuvre [s]")
     p.add_argument("--out", default=None, help="run directory (default runs/demo-<time>/ here)")
     p.add_argument("--headless", action="store_true", help="save a .rrd instead of spawning the Rerun viewer")

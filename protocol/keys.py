@@ -46,6 +46,7 @@ VERBS: tuple[str, ...] = (
     "disarm",
     "circle",
     "figure-eight",
+    "sysid",
     "stop",
     "estop",
     "reset",

@@ -1023,10 +1023,10 @@ def parse_json(payload: Any, what: str = "message") -> Any:
 
 # --- enums ----------------------------------------------------------------
 
-Phase = Literal["idle", "accelerate", "pulse", "hold", "stop"]
+Phase = Literal["idle", "accelerate", "pulse", "hold", "stop", "sysid"]
 Level = Literal["info", "warn", "error"]
 Direction = Literal["rx", "tx"]
-Verb = Literal["arm", "disarm", "circle", "figure-eight", "stop", "estop", "reset", "set-params", "heartbeat"]
+Verb = Literal["arm", "disarm", "circle", "figure-eight", "sysid", "stop", "estop", "reset", "set-params", "heartbeat"]
 
 PHASES: tuple[str, ...] = typing.get_args(Phase)
 LEVELS: tuple[str, ...] = typing.get_args(Level)

@@ -113,7 +113,10 @@ def test_bad_keys_and_names():
 def test_streams_and_verbs_agree_with_messages():
     assert set(keys.TELEMETRY_STREAMS) == set(m.STREAM_TYPES)
     assert m.VERBS == keys.VERBS
-    assert m.PHASES == ("idle", "accelerate", "pulse", "hold", "stop")
+    assert m.PHASES == ("idle", "accelerate", "pulse", "hold", "stop", "sysid")
+    from vehicle_agent import controller
+
+    assert controller.PHASES == m.PHASES
 
 
 # --- round trips ----------------------------------------------------------

@@ -15,11 +15,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
-from typing import Sequence
+from typing import Any, Sequence
+
+from . import sysid
 
 Vec4 = tuple[float, float, float, float]
 
-PHASES = ("idle", "accelerate", "pulse", "hold", "stop")
+PHASES = ("idle", "accelerate", "pulse", "hold", "stop", "sysid")
 
 
 def _sat(x: float, lim: float) -> float:
@@ -70,7 +72,8 @@ class Segment:
 
     kind: "accelerate" (speed up straight to u), "pulse" (differential torque
     toward the sign of r until |r| reaches switch_r), "hold" (regulate the
-    equilibrium (u, beta, r) with feedforward tau_star), "stop".
+    equilibrium (u, beta, r) with feedforward tau_star), "stop", "sysid"
+    (an identification program, vehicle_agent/sysid.py; u is its speed target).
     """
 
     kind: str
@@ -83,6 +86,7 @@ class Segment:
     w_r: Vec4 = (0.0, 0.0, -1.0, 1.0)
     gains: "Gains | None" = None  # per-equilibrium gains; None -> ControllerParams.gains
     pulse: "Pulse | None" = None  # pulse shape; None -> ControllerParams.pulse
+    sysid: Any = None  # sysid.Program of a "sysid" segment
 
 
 @dataclass(frozen=True)
@@ -175,6 +179,8 @@ def _raw_command(cp: ControllerParams, seg: Segment, s: ControllerState, m: Meas
         d_r = _sat(g.kp_r * e_r + g.ki_r * z_r - g.kd_r * dr, g.tau_r_bar)
         raw = tuple(seg.tau_star[i] + seg.w_u[i] * d_u + seg.w_r[i] * d_r for i in range(4))
         return raw, z_u, z_r
+    if seg.kind == "sysid":
+        return sysid.command(seg, s, m, dt)
     return (0.0, 0.0, 0.0, 0.0), 0.0, 0.0  # stop
 
 
@@ -186,6 +192,8 @@ def _advance(plan: Plan, cp: ControllerParams, s: ControllerState, m: Measuremen
         nxt = s.t_seg >= seg.duration
     elif seg.kind == "pulse":
         nxt = s.t_seg >= seg.duration or (m.r * math.copysign(1.0, seg.r) >= (seg.pulse or cp.pulse).switch_r)
+    elif seg.kind == "sysid":
+        nxt = s.t_seg >= seg.duration or sysid.finished(seg, m)
     else:
         nxt = s.t_seg >= seg.duration
     if not nxt:

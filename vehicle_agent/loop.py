@@ -23,10 +23,10 @@ from . import safety
 from .can_io import CanIO
 from .params import SIM, VehicleParams
 
-MANOEUVRE_VERBS = ("circle", "figure-eight")
+MANOEUVRE_VERBS = ("circle", "figure-eight", "sysid")
 # Zenoh verbs -> supervisor verbs
 _SAFETY_VERB = {"arm": "arm", "disarm": "disarm", "stop": "stop", "estop": "estop", "reset": "reset",
-                "circle": "start", "figure-eight": "start"}
+                "circle": "start", "figure-eight": "start", "sysid": "start"}
 
 
 class Clock(Protocol):

@@ -19,12 +19,12 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
-from . import equilibrium
+from . import equilibrium, sysid
 from .controller import ControllerParams, Gains, Plan, Pulse, Segment
 from .params import SIM, VehicleParams
 
 DEFAULT_PARAMS_FILE = Path(__file__).with_name("controller_params.toml")
-MANOEUVRES = ("circle", "figure-eight")
+MANOEUVRES = ("circle", "figure-eight", "sysid")
 
 
 class ParamsError(ValueError):
@@ -77,6 +77,8 @@ def plan(name: str, cfg: dict | None = None, p: VehicleParams = SIM, **over) -> 
     if name not in MANOEUVRES:
         raise ValueError(f"unknown manoeuvre {name!r}; known: {', '.join(MANOEUVRES)}")
     cfg = cfg or load_params_file()
+    if name == "sysid":
+        return _sysid_plan(cfg, p, over)
     try:
         m = {**cfg[name], **over}
         gains = _build(Gains, dict(m.get("gains", {})), f"{name}.gains")
@@ -100,3 +102,14 @@ def plan(name: str, cfg: dict | None = None, p: VehicleParams = SIM, **over) -> 
         ]
     segs.append(Segment("stop", stop_s))
     return Plan(name, tuple(segs))
+
+
+def _sysid_plan(cfg: dict, p: VehicleParams, over: dict) -> Plan:
+    """The identification manoeuvre (vehicle_agent/sysid.py) from the [sysid] table."""
+    if "sysid" not in cfg:
+        raise ParamsError("the controller parameter file has no [sysid] table")
+    cp = controller_params(cfg, p)
+    try:
+        return Plan("sysid", tuple(sysid.build(cfg["sysid"], p, cp.slew, Segment, over)))
+    except sysid.SysidError as e:
+        raise ParamsError(str(e)) from None

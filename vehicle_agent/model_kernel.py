@@ -88,6 +88,13 @@ def _stage(p, u, v, r, t1, t2, t3, t4, c1, c2, c3, c4, k):
 
 
 @njit
+def specific_force(u, v, r, t1, t2, t3, t4, k):
+    """(ax, ay) = sum F / m, what an accelerometer at the CoM reads (model.body_accel's ax, ay)."""
+    s = _stage(0.0, u, v, r, t1, t2, t3, t4, 0.0, 0.0, 0.0, 0.0, k)
+    return s[3] - v * r, s[4] + u * r
+
+
+@njit
 def rk4(X, Y, p, u, v, r, t1, t2, t3, t4, c1, c2, c3, c4, dt, k):
     """One RK4 step of the 10-state model: model.rk4_step's result as a 10-tuple."""
     tmax = k[_TMAX]

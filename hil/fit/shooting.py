@@ -1,0 +1,333 @@
+"""The residuals `hil fit` minimises: multiple shooting over short windows of the car's own log.
+
+Each window (default 0.5 s) starts from a state whose u, v, r are free (the lateral speed v is never
+measured) and whose wheel torques are the measured ones; from there the agent's own model
+(vehicle_agent.model_kernel.rk4: the plant's compiled RK4, bit for bit model.rk4_step) integrates
+under the logged torque commands, each held for one control period, as the motor controllers hold
+them. Short windows keep an open-loop-unstable drift from running away from the data, so the cost
+stays smooth in the parameters.
+
+Residuals, each divided by its channel's noise level (`Sigmas`), at every sample of every window:
+
+    omega_i - (u - r y_i) / R_w        4 wheel speeds (the model has no longitudinal slip)
+    gyro_z - (r + b_g)                 the IMU's yaw rate and its bias (one per log)
+    a_x - (a_x,model + b_ax)           specific force at the CoM, when the log has the IMU's frames
+    a_y - (a_y,model + b_ay)
+    tau_meas_i - tau_i                 4 wheel torques: the motor lag T_m from the command
+
+plus a weak prior on every window's start state (it makes a window with nothing to say about v, the
+car at rest, well posed without moving anything else). Which parameters move is `free`; the others
+stay at the base profile's values.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import numpy as np
+
+from vehicle_agent import model_kernel
+from vehicle_agent.jit import njit
+from vehicle_agent.params import FIELDS, VehicleParams
+
+from .logread import CarLog
+
+N_OUT = 8  # u, r, tau1..4, ax, ay
+# weak prior on each window's start state: sigma of u0, v0, r0 around their initial guesses
+PRIOR_SIGMA = (5.0, 5.0, 5.0)
+# relative bounds of a free physical parameter around the base value (inside FIELDS' own bounds)
+REL_BOUNDS = (0.1, 10.0)
+
+
+@njit
+def _simulate(k, x0, cmd, starts, lens, dt, out):
+    """Integrate every window from its start state; out[row] = (u, r, tau1..4, ax, ay) at each sample."""
+    row = 0
+    for w in range(x0.shape[0]):
+        u, v, r = x0[w, 0], x0[w, 1], x0[w, 2]
+        t1, t2, t3, t4 = x0[w, 3], x0[w, 4], x0[w, 5], x0[w, 6]
+        s = starts[w]
+        for j in range(lens[w]):
+            ax, ay = model_kernel.specific_force(u, v, r, t1, t2, t3, t4, k)
+            out[row, 0] = u
+            out[row, 1] = r
+            out[row, 2] = t1
+            out[row, 3] = t2
+            out[row, 4] = t3
+            out[row, 5] = t4
+            out[row, 6] = ax
+            out[row, 7] = ay
+            row += 1
+            if j + 1 < lens[w]:
+                c = cmd[s + j]
+                o = model_kernel.rk4(0.0, 0.0, 0.0, u, v, r, t1, t2, t3, t4, c[0], c[1], c[2], c[3], dt, k)
+                u, v, r, t1, t2, t3, t4 = o[3], o[4], o[5], o[6], o[7], o[8], o[9]
+
+
+@dataclass(frozen=True)
+class Sigmas:
+    """Noise level of each residual channel (SI units); the fit re-estimates them from its residuals."""
+
+    omega: float = 0.2   # rad/s per wheel (0.01 m/s at the contact point)
+    gyro: float = 0.0015  # rad/s
+    accel: float = 0.02  # m/s^2
+    tau: float = 0.005   # N m
+
+    def as_dict(self) -> dict:
+        return {"omega": self.omega, "gyro": self.gyro, "accel": self.accel, "tau": self.tau}
+
+
+@dataclass
+class Windows:
+    """Where the shooting windows lie in the concatenated sample arrays."""
+
+    start: np.ndarray  # (W,) int64, first sample
+    length: np.ndarray  # (W,) int64
+    log: np.ndarray  # (W,) which log
+
+    @property
+    def n(self) -> int:
+        return len(self.start)
+
+
+def make_windows(logs: Sequence[CarLog], offsets: Sequence[int], window_s: float, min_speed: float = 0.3,
+                 dt: float = 0.005) -> Windows:
+    """Cut each log's live stretches (axes in closed loop, supervisor running) into windows.
+
+    A stretch's tail shorter than half a window joins the window before it; windows in which the car
+    never exceeds min_speed (standing, nothing to learn) are left out, as are samples whose wheel or
+    torque feedback is missing.
+    """
+    L = max(4, int(round(window_s / dt)))
+    st, ln, lg = [], [], []
+    for li, (log, off) in enumerate(zip(logs, offsets)):
+        ok = log.live & np.all(np.isfinite(log.omega), axis=1) & np.all(np.isfinite(log.tau_meas), axis=1) \
+            & np.all(np.isfinite(log.tau_cmd), axis=1) & np.isfinite(log.gyro_z)
+        speed = np.abs(log.omega.mean(axis=1))
+        i, n = 0, log.n
+        while i < n:
+            if not ok[i]:
+                i += 1
+                continue
+            j = i
+            while j < n and ok[j]:
+                j += 1
+            # stretch [i, j): windows of L, the last one taking a short tail
+            a = i
+            while a < j:
+                b = min(a + L, j)
+                if j - b < L // 2:
+                    b = j
+                if b - a >= 4 and np.max(speed[a:b]) * _rw(log) > min_speed:
+                    st.append(off + a)
+                    ln.append(b - a)
+                    lg.append(li)
+                a = b
+            i = j
+    return Windows(np.array(st, np.int64), np.array(ln, np.int64), np.array(lg, np.int64))
+
+
+def _rw(log: CarLog) -> float:
+    return log.meta.get("_Rw", 0.048)
+
+
+@dataclass
+class Layout:
+    """Parameter vector z = [free physical (relative to base) | per-log biases | per-window (u0, v0, r0)]."""
+
+    free: tuple[str, ...]
+    n_logs: int
+    has_accel: tuple[bool, ...]
+    n_windows: int
+    bias_index: dict = field(default_factory=dict)  # (log, "g"|"ax"|"ay") -> column
+
+    def __post_init__(self):
+        c = len(self.free)
+        for li in range(self.n_logs):
+            for b in (("g", "ax", "ay") if self.has_accel[li] else ("g",)):
+                self.bias_index[(li, b)] = c
+                c += 1
+        self.n_global = c
+
+    @property
+    def n(self) -> int:
+        return self.n_global + 3 * self.n_windows
+
+    def window_cols(self, w: int) -> tuple[int, int, int]:
+        c = self.n_global + 3 * w
+        return c, c + 1, c + 2
+
+
+class Problem:
+    """The least-squares problem of one or more logs: residuals(z), its sparsity, start and bounds."""
+
+    def __init__(self, logs: Sequence[CarLog], base: VehicleParams, free: Sequence[str], window_s: float = 0.5,
+                 sigmas: Sigmas = Sigmas(), v_guess: Sequence[np.ndarray] | None = None):
+        unknown = [f for f in free if f not in FIELDS]
+        if unknown:
+            raise ValueError(f"cannot fit {', '.join(unknown)}: not a physical field ({', '.join(FIELDS)})")
+        self.logs = list(logs)
+        self.base = base
+        self.free = tuple(free)
+        self.sigmas = sigmas
+        for log in self.logs:
+            log.meta["_Rw"] = base.Rw
+        offs = np.cumsum([0] + [lg.n for lg in self.logs])[:-1]
+        self.offsets = offs
+        cat = lambda name: np.concatenate([getattr(lg, name) for lg in self.logs])
+        self.cmd = np.ascontiguousarray(cat("tau_cmd"), float)
+        self.tau_meas = cat("tau_meas")
+        self.omega = cat("omega")
+        self.gyro = cat("gyro_z")
+        self.ax = cat("ax")
+        self.ay = cat("ay")
+        self.dt = float(np.median(np.diff(self.logs[0].t)))
+        self.win = make_windows(self.logs, offs, window_s, dt=self.dt)
+        if self.win.n == 0:
+            raise ValueError("no stretch of the logs has the car moving under closed-loop torque control")
+        self.layout = Layout(self.free, len(self.logs), tuple(lg.has_accel for lg in self.logs), self.win.n)
+        w = self.win
+        self.rows = np.concatenate([np.arange(s, s + n) for s, n in zip(w.start, w.length)])  # sample per row
+        self.row_window = np.repeat(np.arange(w.n), w.length)
+        self.row_log = w.log[self.row_window]
+        self.n_rows = len(self.rows)
+        self._out = np.empty((self.n_rows, N_OUT))
+        self.yw = np.array([y for (_, y) in base.wheel_xy])
+        self.accel_rows = np.array([self.layout.has_accel[li] for li in self.row_log])
+        self._x0_guess(v_guess)
+
+    # ------------------------------------------------------------------ parameters
+    def params(self, z: np.ndarray) -> VehicleParams:
+        kw = {f: float(z[i]) * float(getattr(self.base, f)) for i, f in enumerate(self.free)}
+        return self.base.with_(**kw) if kw else self.base
+
+    def _x0_guess(self, v_guess) -> None:
+        w = self.win
+        s = w.start
+        p = self.base
+        om = self.omega[s]
+        u0 = p.Rw * om.mean(axis=1)
+        r0 = p.Rw * ((om[:, 1] + om[:, 3]) - (om[:, 0] + om[:, 2])) / (2.0 * p.b)
+        v0 = np.zeros(w.n)
+        if v_guess is not None:
+            vg = np.concatenate(list(v_guess))
+            v0 = np.where(np.isfinite(vg[s]), vg[s], 0.0)
+        self.x0_guess = np.column_stack([u0, v0, r0])
+
+    def z0(self) -> np.ndarray:
+        """Start: the base profile, zero biases, each window from its measured u, r and guessed v."""
+        L = self.layout
+        z = np.zeros(L.n)
+        z[:len(self.free)] = 1.0
+        z[L.n_global:] = self.x0_guess.ravel()
+        return z
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        L = self.layout
+        lo = np.full(L.n, -np.inf)
+        hi = np.full(L.n, np.inf)
+        for i, f in enumerate(self.free):
+            b = float(getattr(self.base, f))
+            spec = FIELDS[f]
+            lo[i] = max(REL_BOUNDS[0], (spec.lo / b) if spec.lo > 0 else 0.0)
+            hi[i] = min(REL_BOUNDS[1], spec.hi / b)
+        return lo, hi
+
+    def x_scale(self) -> np.ndarray:
+        L = self.layout
+        xs = np.ones(L.n)
+        xs[:len(self.free)] = 0.1
+        for (li, b), c in L.bias_index.items():
+            xs[c] = self.sigmas.gyro if b == "g" else self.sigmas.accel
+        xs[L.n_global:] = 0.1
+        return xs
+
+    # ------------------------------------------------------------------ residuals
+    def channels(self) -> list[tuple[str, int]]:
+        """(name, count) of the residual channels per sample, in row order."""
+        return [("omega", 4), ("gyro", 1), ("ax", 1), ("ay", 1), ("tau", 4)]
+
+    def simulate(self, z: np.ndarray) -> np.ndarray:
+        """(rows, 8) simulated u, r, tau1..4, ax, ay at every window sample."""
+        p = self.params(z)
+        k = model_kernel.consts(p)
+        L = self.layout
+        nw = z[L.n_global:].reshape(-1, 3)
+        x0 = np.empty((self.win.n, 7))
+        x0[:, :3] = nw
+        x0[:, 3:] = self.tau_meas[self.win.start]
+        _simulate(k, x0, self.cmd, self.win.start, self.win.length, self.dt, self._out)
+        return self._out
+
+    def residual_parts(self, z: np.ndarray) -> dict[str, np.ndarray]:
+        """Unscaled residuals (measured - model) per channel, NaN where the measurement is missing."""
+        y = self.simulate(z)
+        p = self.params(z)
+        L = self.layout
+        rows = self.rows
+        u, r = y[:, 0], y[:, 1]
+        om_model = (u[:, None] - r[:, None] * self.yw[None, :]) / p.Rw
+        bg = np.zeros(self.n_rows)
+        bax = np.zeros(self.n_rows)
+        bay = np.zeros(self.n_rows)
+        for (li, b), c in L.bias_index.items():
+            m = self.row_log == li
+            (bg if b == "g" else bax if b == "ax" else bay)[m] = z[c]
+        return {
+            "omega": self.omega[rows] - om_model,
+            "gyro": self.gyro[rows] - (r + bg),
+            "ax": np.where(self.accel_rows, self.ax[rows] - (y[:, 6] + bax), np.nan),
+            "ay": np.where(self.accel_rows, self.ay[rows] - (y[:, 7] + bay), np.nan),
+            "tau": self.tau_meas[rows] - y[:, 2:6],
+        }
+
+    def residuals(self, z: np.ndarray) -> np.ndarray:
+        parts = self.residual_parts(z)
+        sg = self.sigmas
+        cols = [parts["omega"] / sg.omega, parts["gyro"][:, None] / sg.gyro, parts["ax"][:, None] / sg.accel,
+                parts["ay"][:, None] / sg.accel, parts["tau"] / sg.tau]
+        res = np.concatenate(cols, axis=1)
+        res = np.where(np.isfinite(res), res, 0.0).ravel()
+        L = self.layout
+        prior = (z[L.n_global:].reshape(-1, 3) - self.x0_guess) / np.array(PRIOR_SIGMA)
+        return np.concatenate([res, prior.ravel()])
+
+    def sparsity(self):
+        """Which parameter each residual can depend on (scipy groups the finite differences by it)."""
+        from scipy.sparse import coo_matrix
+
+        L = self.layout
+        nf = len(self.free)
+        C = 11
+        n_res = self.n_rows * C + 3 * self.win.n
+        base = np.arange(self.n_rows) * C
+        lag = [i for i, f in enumerate(self.free) if f in ("T_m", "taudot_max", "tau_max")]
+        ri, ci = [], []
+
+        def add(rows, cols):
+            rows, cols = np.broadcast_arrays(np.asarray(rows), np.asarray(cols))
+            ri.append(rows.ravel())
+            ci.append(cols.ravel())
+
+        for ch in range(C):
+            rr = base + ch
+            is_tau = ch >= 7
+            for i in range(nf):
+                if not is_tau or i in lag:  # the torques depend only on the motor model
+                    add(rr, i)
+            if not is_tau:
+                for k in range(3):
+                    add(rr, L.n_global + 3 * self.row_window + k)
+        for (li, b), c in L.bias_index.items():
+            ch = {"g": 4, "ax": 5, "ay": 6}[b]
+            add(base[self.row_log == li] + ch, c)
+        add(self.n_rows * C + np.arange(3 * self.win.n), L.n_global + np.arange(3 * self.win.n))
+        r = np.concatenate(ri)
+        c = np.concatenate(ci)
+        return coo_matrix((np.ones(len(r), np.int8), (r, c)), shape=(n_res, L.n)).tocsr()
+
+    def row_clusters(self) -> np.ndarray:
+        """Window index of every residual row (the prior rows belong to their window)."""
+        C = 11
+        return np.concatenate([np.repeat(self.row_window, C), np.repeat(np.arange(self.win.n), 3)])
