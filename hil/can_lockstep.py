@@ -174,8 +174,9 @@ class LockstepRun:
 
     def run(self) -> list[tuple[str, bool, str]]:
         rc = self.rc
-        plan = self.agent.plans[rc.scenario]
-        total = rc.start_at + sum(s.duration for s in plan.segments) + rc.tail_s
+        plan = self.agent.plans.get(rc.scenario)
+        # a car without this drift (no equilibrium on its profile) flies nothing: the agent refuses the start
+        total = rc.start_at + (sum(s.duration for s in plan.segments) if plan else 0.0) + rc.tail_s
         n_sub = rc.plant_hz // rc.control_hz
         dt_p = 1.0 / rc.plant_hz
         n_ctl = int(round(total * rc.control_hz))

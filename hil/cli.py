@@ -257,10 +257,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_report)
 
     from .fault_matrix import add_faults_parser
+    from .fit.cli import add_fit_parser
     from .replay import add_replay_parser
 
     add_replay_parser(sub)
     add_faults_parser(sub)
+    add_fit_parser(sub)
     return ap
 
 

@@ -231,6 +231,25 @@ def load_default(p: VehicleParams = SIM) -> EquilibriumMap:
     return EquilibriumMap.load(DEFAULT_MAP, p)
 
 
+# Maps of profile files (a fitted car's, `hil fit --out`), by physics hash: profiles.load_profile registers the
+# map a profile names, and the plans look it up by the car's parameters (map_for), so a car that has a map never
+# solves an equilibrium, whichever entry point loaded its profile.
+_REGISTERED: dict[str, EquilibriumMap] = {}
+
+
+def register(path: str | Path, p: VehicleParams) -> EquilibriumMap:
+    """Load the map at path for the car p (StaleMap if built for other physics) and make map_for(p) return it."""
+    m = EquilibriumMap.load(path, p)
+    _REGISTERED[physics_hash(p)] = m
+    return m
+
+
+def map_for(p: VehicleParams) -> EquilibriumMap:
+    """The map for p's physics: a registered one, else the shipped map (MapError/StaleMap if it is not p's)."""
+    m = _REGISTERED.get(physics_hash(p))
+    return m if m is not None else load_default(p)
+
+
 def _locate(grid: np.ndarray, x: float) -> tuple[int, float]:
     """Index of the interval holding x and the fraction within it (x already within the grid)."""
     n = len(grid)

@@ -21,6 +21,7 @@ from . import controller as ctl
 from . import manoeuvres
 from . import safety
 from .can_io import CanIO
+from .equilibrium import InfeasibleEquilibrium
 from .params import SIM, VehicleParams
 
 MANOEUVRE_VERBS = ("circle", "figure-eight", "sysid")
@@ -72,7 +73,13 @@ class Agent:
         p = cfg.params
         pfile = manoeuvres.load_params_file(cfg.controller_file)
         self.cp = replace(manoeuvres.controller_params(pfile, p), beta_feedback=cfg.beta_feedback)
-        self.plans = {name: manoeuvres.plan(name, pfile, p, **dict(cfg.plan_overrides)) for name in MANOEUVRE_VERBS}
+        self.plans: dict[str, ctl.Plan] = {}
+        self.plan_errors: dict[str, str] = {}  # manoeuvres this car cannot fly (no drift equilibrium on its profile)
+        for name in MANOEUVRE_VERBS:
+            try:
+                self.plans[name] = manoeuvres.plan(name, pfile, p, **dict(cfg.plan_overrides))
+            except InfeasibleEquilibrium as e:  # e.g. a low-grip car has no circle drift: refuse it, fly the rest
+                self.plan_errors[name] = str(e)
         self.limits = limits or safety.load_limits(cfg.safety_file, p)
         self.sup = safety.initial()
         self.plan: Optional[ctl.Plan] = None
@@ -197,6 +204,8 @@ class Agent:
                 pc.reply(False, f"unknown verb {v!r}")
                 continue
             ok, why = safety.accepted(sv, self.sup.state)
+            if ok and sv == "start" and v not in self.plans:
+                ok, why = False, f"{v}: {self.plan_errors.get(v, 'no plan')}"
             if not ok:
                 pc.reply(False, why)
                 continue

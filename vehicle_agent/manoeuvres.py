@@ -60,11 +60,12 @@ def controller_params(cfg: dict | None = None, p: VehicleParams = SIM) -> Contro
 
 @lru_cache(maxsize=64)
 def _tau_star(u: float, beta: float, r: float, p: VehicleParams):
-    """tau* from the shipped equilibrium map when it covers the point, else solved (at start-up only)."""
+    """tau* from the car's equilibrium map (a profile file's, else the shipped one) when it covers the point,
+    else solved (at start-up only)."""
     from . import eqmap
 
     try:
-        m = eqmap.load_default(p)
+        m = eqmap.map_for(p)
         if abs(abs(r) - m.r) < 1e-9:
             return tuple(float(x) for x in m.tau(u, beta, 1 if r > 0 else -1))
     except (eqmap.MapError, OSError, ValueError):

@@ -95,7 +95,21 @@ def profile_from_dict(doc: dict[str, Any], path: Optional[Path] = None) -> Profi
             raise ProfileError(f"{where}: eqmap must be a path string")
         eq_path = (path.parent / eq) if path else Path(eq)
     params = replace(PROFILES[base], name=name, **checked)
+    if eq_path is not None:
+        _register_map(eq_path, params, where)
     return Profile(params, base=base, overrides=checked, provenance=prov, path=path, eqmap=eq_path)
+
+
+def _register_map(path: Path, params: VehicleParams, where: str) -> None:
+    """Check the profile's equilibrium map is this car's and hand it to the plans (eqmap.map_for)."""
+    from .eqmap import MapError, register
+
+    if not path.is_file():
+        raise ProfileError(f"{where}: eqmap {path} does not exist")
+    try:
+        register(path, params)
+    except MapError as e:
+        raise ProfileError(f"{where}: eqmap: {e}") from None
 
 
 def resolve(spec: str) -> VehicleParams:

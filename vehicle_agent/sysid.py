@@ -180,7 +180,9 @@ def build(table: dict, p: Any, slew: float, segment_cls: Any, over: dict | None 
     """
     t = dict(table)
     for k, v in (over or {}).items():
-        if k in t and not isinstance(t[k], dict):
+        if k in t and isinstance(t[k], dict) and isinstance(v, dict):
+            t[k] = {**t[k], **v}  # e.g. {"straight": {"amps": [0.3]}}
+        elif k in t and not isinstance(t[k], dict):
             t[k] = v
     top = ("u", "blocks", "speed", "straight", "steps", "chirp", "drift", "brake", "stop_s")
     _check_keys(t, top, "sysid")

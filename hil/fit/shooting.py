@@ -65,6 +65,51 @@ def _simulate(k, x0, cmd, starts, lens, dt, out):
                 u, v, r, t1, t2, t3, t4 = o[3], o[4], o[5], o[6], o[7], o[8], o[9]
 
 
+@njit
+def _residuals(k, x0, cmd, starts, lens, dt, bias, omega, gyro, ax, ay, tau, use_accel, inv_rw, yw, isig, out):
+    """Scaled residuals (measured - model) / sigma, 11 per sample, in row order: _simulate fused with them.
+
+    bias: (W, 3) the window's log's (b_g, b_ax, b_ay); isig: 1/sigma of (omega, gyro, accel, tau);
+    a NaN measurement gives a zero residual.
+    """
+    row = 0
+    for w in range(x0.shape[0]):
+        u, v, r = x0[w, 0], x0[w, 1], x0[w, 2]
+        t1, t2, t3, t4 = x0[w, 3], x0[w, 4], x0[w, 5], x0[w, 6]
+        s = starts[w]
+        acc = use_accel[w]
+        for j in range(lens[w]):
+            i = s + j
+            o = out[row]
+            for q in range(4):
+                e = (omega[i, q] - (u - r * yw[q]) * inv_rw) * isig[0]
+                o[q] = e if e == e else 0.0
+            e = (gyro[i] - (r + bias[w, 0])) * isig[1]
+            o[4] = e if e == e else 0.0
+            if acc:
+                fx, fy = model_kernel.specific_force(u, v, r, t1, t2, t3, t4, k)
+                e = (ax[i] - (fx + bias[w, 1])) * isig[2]
+                o[5] = e if e == e else 0.0
+                e = (ay[i] - (fy + bias[w, 2])) * isig[2]
+                o[6] = e if e == e else 0.0
+            else:
+                o[5] = 0.0
+                o[6] = 0.0
+            e = (tau[i, 0] - t1) * isig[3]
+            o[7] = e if e == e else 0.0
+            e = (tau[i, 1] - t2) * isig[3]
+            o[8] = e if e == e else 0.0
+            e = (tau[i, 2] - t3) * isig[3]
+            o[9] = e if e == e else 0.0
+            e = (tau[i, 3] - t4) * isig[3]
+            o[10] = e if e == e else 0.0
+            row += 1
+            if j + 1 < lens[w]:
+                c = cmd[i]
+                n = model_kernel.rk4(0.0, 0.0, 0.0, u, v, r, t1, t2, t3, t4, c[0], c[1], c[2], c[3], dt, k)
+                u, v, r, t1, t2, t3, t4 = n[3], n[4], n[5], n[6], n[7], n[8], n[9]
+
+
 @dataclass(frozen=True)
 class Sigmas:
     """Noise level of each residual channel (SI units); the fit re-estimates them from its residuals."""
@@ -193,6 +238,8 @@ class Problem:
         self.row_log = w.log[self.row_window]
         self.n_rows = len(self.rows)
         self._out = np.empty((self.n_rows, N_OUT))
+        self._res = np.empty((self.n_rows, 11))
+        self._use_accel = np.array([self.layout.has_accel[li] for li in self.win.log])
         self.yw = np.array([y for (_, y) in base.wheel_xy])
         self.accel_rows = np.array([self.layout.has_accel[li] for li in self.row_log])
         self._x0_guess(v_guess)
@@ -282,16 +329,28 @@ class Problem:
             "tau": self.tau_meas[rows] - y[:, 2:6],
         }
 
+    def _x0(self, z: np.ndarray) -> np.ndarray:
+        x0 = np.empty((self.win.n, 7))
+        x0[:, :3] = z[self.layout.n_global:].reshape(-1, 3)
+        x0[:, 3:] = self.tau_meas[self.win.start]
+        return x0
+
+    def _window_bias(self, z: np.ndarray) -> np.ndarray:
+        b = np.zeros((self.layout.n_logs, 3))
+        for (li, name), c in self.layout.bias_index.items():
+            b[li, ("g", "ax", "ay").index(name)] = z[c]
+        return b[self.win.log]
+
     def residuals(self, z: np.ndarray) -> np.ndarray:
-        parts = self.residual_parts(z)
+        """The scaled residual vector: 11 per window sample, then the window-start priors."""
+        p = self.params(z)
         sg = self.sigmas
-        cols = [parts["omega"] / sg.omega, parts["gyro"][:, None] / sg.gyro, parts["ax"][:, None] / sg.accel,
-                parts["ay"][:, None] / sg.accel, parts["tau"] / sg.tau]
-        res = np.concatenate(cols, axis=1)
-        res = np.where(np.isfinite(res), res, 0.0).ravel()
-        L = self.layout
-        prior = (z[L.n_global:].reshape(-1, 3) - self.x0_guess) / np.array(PRIOR_SIGMA)
-        return np.concatenate([res, prior.ravel()])
+        isig = np.array([1.0 / sg.omega, 1.0 / sg.gyro, 1.0 / sg.accel, 1.0 / sg.tau])
+        _residuals(model_kernel.consts(p), self._x0(z), self.cmd, self.win.start, self.win.length, self.dt,
+                   self._window_bias(z), self.omega, self.gyro, self.ax, self.ay, self.tau_meas, self._use_accel,
+                   1.0 / p.Rw, self.yw, isig, self._res)
+        prior = (z[self.layout.n_global:].reshape(-1, 3) - self.x0_guess) / np.array(PRIOR_SIGMA)
+        return np.concatenate([self._res.ravel(), prior.ravel()])
 
     def sparsity(self):
         """Which parameter each residual can depend on (scipy groups the finite differences by it)."""
