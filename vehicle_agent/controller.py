@@ -193,7 +193,7 @@ def _advance(plan: Plan, cp: ControllerParams, s: ControllerState, m: Measuremen
     elif seg.kind == "pulse":
         nxt = s.t_seg >= seg.duration or (m.r * math.copysign(1.0, seg.r) >= (seg.pulse or cp.pulse).switch_r)
     elif seg.kind == "sysid":
-        nxt = s.t_seg >= seg.duration or sysid.finished(seg, m)
+        nxt = s.t_seg >= seg.duration or sysid.finished(seg, s, m)
     else:
         nxt = s.t_seg >= seg.duration
     if not nxt:

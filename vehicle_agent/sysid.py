@@ -32,6 +32,7 @@ from typing import Any, Sequence
 
 Vec4 = tuple[float, float, float, float]
 
+YAW_ACC_TAU = 0.03  # s, low-pass of the yaw acceleration a drift pulse's switch looks ahead with
 PROGRAMS = ("relay", "steps", "chirp", "pulse", "recover", "brake")
 BLOCKS = ("straight", "steps", "chirp", "drift", "brake")
 
@@ -60,7 +61,8 @@ class Program:
     program: relay (all wheels +-amp, reversed when u leaves [u_lo, u_hi]),
     steps (differential +-amp, square wave of `period`), chirp (differential
     amp sin, frequency f0 -> f1 over the segment), pulse (differential amp,
-    no common mode, ended when |r| >= switch_r), recover (differential
+    no common mode, growing at `rate` up to amp_max until |r| >= switch_r: each car enters
+    its drift at the smallest torque that starts one, so a low-grip car does not overshoot), recover (differential
     -k_r r bounded by amp: a yaw damper), brake (speed PI to zero).
     sign: turn direction of the differential programs (+1: r > 0, CCW).
     Differential torque d: right wheels +d, left -d.
@@ -74,7 +76,11 @@ class Program:
     f0: float = 0.0
     f1: float = 0.0
     sign: float = 1.0
+    rate: float = 0.0      # pulse: N m/s the differential grows by, up to amp_max
+    amp_max: float = 0.0
     switch_r: float = math.inf
+    lead: float = 0.0      # pulse: the switch looks this far ahead along the measured yaw acceleration ...
+    arm_r: float = 0.0     # ... once |r| has reached arm_r (the first torque step alone spins up fast)
     k_r: float = 0.0
     speed: SpeedLoop = SpeedLoop()
 
@@ -97,7 +103,7 @@ def command(seg: Any, s: Any, m: Any, dt: float) -> tuple[Vec4, float, float]:
     """Raw torque request of a sysid segment (seg.sysid: Program) and the new integrators (z_u, z_r).
 
     s: the controller state (t_seg, z_u, tau_c); m: the measurement (u, r).
-    z_u is the speed PI's integrator; z_r is not used.
+    z_u: the speed PI's integrator (the relay's latched direction); z_r: a pulse's yaw acceleration.
     """
     pr: Program = seg.sysid
     t = s.t_seg
@@ -113,7 +119,11 @@ def command(seg: Any, s: Any, m: Any, dt: float) -> tuple[Vec4, float, float]:
         t4 = go * pr.amp
         return (t4, t4, t4, t4), go, 0.0
     if kind == "pulse":
-        return _diff(0.0, math.copysign(pr.amp, pr.sign)), 0.0, 0.0
+        d = min(pr.amp + pr.rate * t, max(pr.amp_max, pr.amp))
+        # z_r: the measured yaw acceleration, low-passed (30 ms), for the look-ahead of `finished`
+        dr = 0.0 if math.isnan(s.r_prev) else (m.r - s.r_prev) / dt
+        z_r = s.z_r + (dr - s.z_r) * min(1.0, dt / YAW_ACC_TAU)
+        return _diff(0.0, math.copysign(d, pr.sign)), 0.0, z_r
     u_ref = 0.0 if kind == "brake" else seg.u
     c, z = _speed_pi(pr.speed, u_ref, m.u, s.z_u, dt)
     if kind == "brake":
@@ -133,20 +143,27 @@ def command(seg: Any, s: Any, m: Any, dt: float) -> tuple[Vec4, float, float]:
     return _diff(c, math.copysign(1.0, pr.sign) * d), z, 0.0
 
 
-def finished(seg: Any, m: Any) -> bool:
-    """Early end of a sysid segment (before its duration): a drift pulse once |r| reaches switch_r."""
+def finished(seg: Any, s: Any, m: Any) -> bool:
+    """Early end of a sysid segment (before its duration): a drift pulse once r, looked `lead` ahead along
+    its measured rate of change (s.z_r), reaches switch_r. The look-ahead ends a fast spin-up (low grip,
+    slow motors) early enough that the yaw damper catches it inside the envelope."""
     pr: Program = seg.sysid
-    return pr.program == "pulse" and m.r * math.copysign(1.0, pr.sign) >= pr.switch_r
+    if pr.program != "pulse":
+        return False
+    sg = math.copysign(1.0, pr.sign)
+    r = m.r * sg
+    return r >= pr.switch_r or (r >= pr.arm_r and r + pr.lead * s.z_r * sg >= pr.switch_r)
 
 
 # --------------------------------------------------------------------------- plan
-def relay_band(amp: float, u_min: float, u_max: float, slew: float, k_acc: float) -> tuple[float, float]:
+def relay_band(amp: float, u_min: float, u_max: float, slew: float, k_acc: float, t_m: float) -> tuple[float, float]:
     """Relay switching speeds so the speed stays in [u_min, u_max] despite the slew-limited reversal.
 
     A reversal from +amp to -amp at `slew` keeps accelerating for amp/slew s, overshooting by
-    k_acc amp^2 / (2 slew) (k_acc = 4 / (R_w m): m/s^2 per N m of common mode).
+    k_acc amp^2 / (2 slew) (k_acc = 4 / (R_w m): m/s^2 per N m of common mode), and the motors follow
+    the command a lag later: another k_acc amp T_m, taken twice (a car may be twice as slow as its profile).
     """
-    over = k_acc * amp * amp / (2.0 * slew)
+    over = k_acc * amp * (amp / (2.0 * slew) + 2.0 * t_m)
     lo, hi = u_min + over, u_max - over
     if lo > hi:
         lo = hi = 0.5 * (u_min + u_max)
@@ -205,7 +222,7 @@ def build(table: dict, p: Any, slew: float, segment_cls: Any, over: dict | None 
             _check_keys(d, ("amps", "u_min", "u_max", "seconds_each"), w)
             k_acc = 4.0 / (p.Rw * p.m)
             for a in _get(d, "amps", w, kind=list):
-                lo, hi = relay_band(float(a), _get(d, "u_min", w), _get(d, "u_max", w), slew, k_acc)
+                lo, hi = relay_band(float(a), _get(d, "u_min", w), _get(d, "u_max", w), slew, k_acc, p.T_m)
                 seg(_get(d, "seconds_each", w), Program("relay", amp=float(a), u_lo=lo, u_hi=hi, speed=sp),
                     u_ref=0.5 * (lo + hi))
         elif b == "steps":
@@ -220,13 +237,14 @@ def build(table: dict, p: Any, slew: float, segment_cls: Any, over: dict | None 
                 seg(_get(d, "seconds", w), Program("chirp", amp=_get(d, "amp", w), f0=_get(d, "f0", w),
                                                    f1=_get(d, "f1", w), speed=sp), u_ref=float(v))
         elif b == "drift":
-            _check_keys(d, ("entries", "diff", "switch_r", "pulse_s", "k_r", "damp_max", "recover_s",
-                            "settle_s", "u"), w)
+            _check_keys(d, ("entries", "diff", "diff_max", "diff_rate", "switch_r", "lead", "arm_r", "pulse_s", "k_r",
+                            "damp_max", "recover_s", "settle_s", "u"), w)
             ud = _get(d, "u", w)
             for i in range(int(_get(d, "entries", w))):
                 sg = 1.0 if i % 2 == 0 else -1.0
                 seg(_get(d, "settle_s", w), Program("steps", amp=0.0, speed=sp), u_ref=ud)
-                seg(_get(d, "pulse_s", w), Program("pulse", amp=_get(d, "diff", w), sign=sg,
+                seg(_get(d, "pulse_s", w), Program("pulse", amp=_get(d, "diff", w), amp_max=_get(d, "diff_max", w),
+                                                   rate=_get(d, "diff_rate", w), sign=sg, lead=_get(d, "lead", w), arm_r=_get(d, "arm_r", w),
                                                    switch_r=_get(d, "switch_r", w)), u_ref=ud)
                 seg(_get(d, "recover_s", w), Program("recover", amp=_get(d, "damp_max", w), k_r=_get(d, "k_r", w),
                                                      speed=sp), u_ref=ud)

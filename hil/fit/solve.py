@@ -226,8 +226,8 @@ def _fit(logs, base, free, window_s, max_rel_std, max_nfev, v_guess) -> FitResul
         sc = math.sqrt(max(cov_c[j, j], 0.0)) * b
         s = max(sj, sc)
         if not s <= max_rel_std * abs(val):
-            est[f] = Estimate(f, val, s, False, f"1-sigma interval +-{s:.3g} is {100 * s / abs(val):.0f} % of the "
-                              f"value (limit {100 * max_rel_std:.0f} %): the log barely excites it",
+            est[f] = Estimate(f, val, s, False, f"1-sigma interval +-{s:.3g} is wider than {100 * max_rel_std:.0f} % "
+                              f"of the estimate {val:.4g} (base {b:.4g}): the log barely excites it",
                               std_jacobian=sj, std_cluster=sc)
         else:
             est[f] = Estimate(f, val, s, True, std_jacobian=sj, std_cluster=sc)
