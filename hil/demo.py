@@ -66,6 +66,9 @@ def run_demo(manoeuvre: str = "figure-eight", duration: float = 40.0, out: Optio
     agent = Agent(AgentConfig(vehicle_id=vehicle, params=params, plan_overrides=over), CanIO(open_bus(chan), driver),
                   link, clock)
     agent_step = agent.step
+    plan = agent.plans.get(manoeuvre)
+    if plan is not None:  # wait at least as long as the manoeuvre lasts (sysid: ~2 min)
+        duration = max(duration, sum(s.duration for s in plan.segments) + 5.0)
 
     def step():
         plant.rt.catch_up(clock.now())
@@ -123,6 +126,9 @@ def run_demo(manoeuvre: str = "figure-eight", duration: float = 40.0, out: Optio
         result["gs_returncode"] = gs.returncode
     for line in (gs_out or "").strip().splitlines()[-6:]:
         log(f"  [ground-station] {line}")
+    if manoeuvre == "sysid":  # no hold phases to score: the log is for `hil fit`
+        log(f"identification log {mcap_path}: fit it with hil fit {mcap_path}")
+        return result
     text, tab = report(str(mcap_path))
     result["table"] = tab
     log(text)

@@ -279,12 +279,14 @@ def _check_between(u, b, r, p, t_interp) -> tuple[float, float]:
 def build_map(
     u_grid: Sequence[float], beta_grid: Sequence[float], r: float, p: VehicleParams = SIM,
     seed: tuple[float, float] | None = None, gap_rel: float = GAP_REL, seam_tol: float = SEAM_TOL,
-    progress: Callable[[str], None] | None = None, command: str = "",
+    progress: Callable[[str], None] | None = None, command: str = "", seed_tau: Sequence[float] | None = None,
 ) -> EquilibriumMap:
     """Solve every node, walk the grid by continuation, then check every edge and cell midpoint.
 
     u_grid, beta_grid: ascending, m/s and rad, for r > 0 (the mirror serves r < 0).
     seed: (u, beta) the walk starts from; default the feasible node with the lowest cost.
+    seed_tau: torques the seed node's equilibrium is warm-started from (default: its cold global
+    minimum), so the walk follows that branch (hil fit: the branch of the profile the car was fitted from).
     At each node the walk takes, among the warm-started solutions from its solved neighbours
     and the node's global minimum, those costing at most (1 + gap_rel) x the global minimum,
     the one closest to its neighbours. Midpoints whose interpolated torque lies more than
@@ -333,6 +335,10 @@ def build_map(
         if np.isfinite(J[s]):
             continue                      # later entries only start walks on islands the first cannot reach
         T[s], J[s], src[s] = Tg[s], Jg[s], 0
+        if seed_tau is not None and s == start:
+            e = _solve_or_none(u[s[0]], b[s[1]], r, p, warm=seed_tau)
+            if e is not None:
+                T[s], J[s], src[s] = e.tau, e.cost, 1
         q = deque([s])
         while q:
             i, j = q.popleft()

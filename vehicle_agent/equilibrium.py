@@ -408,6 +408,29 @@ def solve(
     return Equilibrium(u, beta, r, tau, cost(p, u, beta, r, tau), g, True)
 
 
+def follow(u: float, beta: float, r: float, p_from: VehicleParams, p_to: VehicleParams, tau: Sequence[float],
+           steps: int = 20) -> Equilibrium:
+    """The equilibrium of car p_to on the branch of `tau` (an equilibrium of car p_from at the same point).
+
+    Warm-started solves along the straight line between the two cars' physical fields. Why: the
+    lowest-cost torques hop between branches of near-equal cost as a car's parameters change
+    (drift-control-findings.md, "Cars that differ from the model"), while a pulse-hold controller
+    tuned on one car captures the drift of that branch; an identified car keeps the branch of the
+    profile it was identified from (tests/test_fit.py, the closed loop on a fitted car).
+    Raises InfeasibleEquilibrium when a car on the way has no equilibrium at the point.
+    """
+    from .params import FIELDS
+
+    e = None
+    for k in range(1, steps + 1):
+        lam = k / steps
+        p = p_to if k == steps else p_from.with_(
+            **{f: (1.0 - lam) * getattr(p_from, f) + lam * getattr(p_to, f) for f in FIELDS})
+        e = solve(u, beta, r, p, warm=tau)
+        tau = e.tau
+    return e
+
+
 def main(argv: list[str] | None = None) -> int:
     from protocol.cli import OneLineParser
 

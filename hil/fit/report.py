@@ -81,29 +81,50 @@ def provenance(res: FitResult, command: str = "") -> dict:
     }
 
 
+MAP_GAP_REL = 0.05  # the fitted car's map follows its profile's branch while it costs < 5 % above the minimum
+
+
 def manoeuvre_grid(cfg: Optional[dict] = None):
-    """(u grid, beta grid [rad], r) covering the paper's manoeuvres' set points, each set point a grid node.
+    """(u grid, beta grid [rad], r, seed (u, beta)) covering the paper's manoeuvres' set points, each a grid node.
 
     Every hold's (u, beta) lies on the grid, so the plans read their tau* at a node (no interpolation);
     the grid reaches 0.2 m/s and 4 deg around them for controllers that move the set point a little.
+    The seed is the figure-eight's point (the harder drift).
     """
     from vehicle_agent import manoeuvres
 
     cfg = cfg or manoeuvres.load_params_file()
-    pts = [(float(cfg[n]["u"]), float(cfg[n]["beta_deg"]), abs(float(cfg[n]["r"]))) for n in ("circle", "figure-eight")]
-    rs = {p[2] for p in pts}
-    r = max(rs)  # the manoeuvres share r = 2.8; a map holds one |r|
+    pts = [(float(cfg[n]["u"]), float(cfg[n]["beta_deg"]), abs(float(cfg[n]["r"]))) for n in ("figure-eight", "circle")]
+    r = pts[0][2]  # the manoeuvres share r = 2.8; a map holds one |r|
     us = [p[0] for p in pts if p[2] == r]
     bs = [p[1] for p in pts if p[2] == r]
     u = np.round(np.arange(round(min(us) - 0.2, 6), max(us) + 0.2 + 1e-9, 0.1), 6)
     b = np.arange(math.floor(min(bs)) - 4.0, math.ceil(max(bs)) + 4.0 + 1e-9, 1.0)
-    return u, np.radians(b), r
+    return u, np.radians(b), r, (pts[0][0], math.radians(pts[0][1]))
+
+
+def fitted_map(p, base, progress=None, command: str = ""):
+    """The equilibrium map of the fitted car p, on the branch its base profile's plans use.
+
+    The seed node (the figure-eight's set point) is warm-started from the base car's tau* carried over
+    to p by parameter continuation (equilibrium.follow), and the walk keeps that branch: the paper's
+    pulse, tuned on the base car, captures that drift, while the fitted car's lowest-cost torques may sit
+    on another branch it does not capture (drift-control-findings.md).
+    """
+    from vehicle_agent import eqmap, equilibrium, manoeuvres
+
+    u, b, r, (us, bs) = manoeuvre_grid()
+    try:
+        seed_tau = equilibrium.follow(us, bs, r, base, p, manoeuvres._tau_star(us, bs, r, base)).tau
+    except equilibrium.InfeasibleEquilibrium:
+        seed_tau = None  # the base car has no such drift: the map starts from the fitted car's own minimum
+    return eqmap.build_map(u, b, r, p, seed=(us, bs), seed_tau=seed_tau, gap_rel=MAP_GAP_REL, progress=progress,
+                           command=command)
 
 
 def write_profile_and_map(res: FitResult, out: str | Path, name: Optional[str] = None, command: str = "",
                           build_map: bool = True, progress=None) -> tuple[Path, Optional[Path]]:
     """Write the fitted car as a TOML profile, and its equilibrium map next to it (`<stem>.eqmap.npz`)."""
-    from vehicle_agent import eqmap
     from vehicle_agent.profiles import write_profile
 
     out = Path(out)
@@ -111,8 +132,7 @@ def write_profile_and_map(res: FitResult, out: str | Path, name: Optional[str] =
     base = res.base.name if res.base.name in PROFILES else "sim"
     map_path = None
     if build_map:
-        u, b, r = manoeuvre_grid()
-        m = eqmap.build_map(u, b, r, p, progress=progress, command=command)
+        m = fitted_map(p, res.base, progress=progress, command=command)
         map_path = m.save(out.with_name(out.stem + ".eqmap.npz"))
     write_profile(out, p, base=base, provenance=provenance(res, command),
                   eqmap=map_path.name if map_path else None)
