@@ -69,8 +69,9 @@ def cmd_fit(a) -> int:
     from .solve import fit
 
     try:
+        base = resolve(a.base) if a.base else None  # a bad profile fails before minutes of log reading
         logs = [read_log(path, a.vehicle) for path in a.logs]
-        base = resolve(a.base) if a.base else agent_profile(logs[0])
+        base = base or agent_profile(logs[0])
     except (LogError, ProfileError) as e:
         print(f"hil fit: {e}", file=sys.stderr)
         return EXIT_USAGE

@@ -32,7 +32,12 @@ from .logread import CarLog
 from .shooting import Problem, Sigmas
 
 DEFAULT_FREE = ("mu", "C_alpha", "T_m", "Iz", "m")
-SIGMA_FLOOR = Sigmas(omega=1e-3, gyro=1e-5, accel=1e-4, tau=1e-5)
+# The noise levels are re-estimated from the residuals, but never below these. The torque feedback of the
+# virtual car is exact to float32 (residual RMS ~1e-8 N m): what is left then is the discretisation of the
+# motor lag (one RK4 step per control period against the plant's five), which biases T_m by ~1e-5 relative.
+# 1e-3 N m (0.1 % of tau_max, the resolution a real motor controller's torque estimate does not beat)
+# keeps T_m's interval wider than that bias instead of claiming a precision the model does not have.
+SIGMA_FLOOR = Sigmas(omega=1e-3, gyro=1e-5, accel=1e-4, tau=1e-3)
 ZERO_SENSITIVITY = 1e-9  # column norm relative to the largest free column: "changes no prediction"
 RANK_TOL = 1e-10  # eigenvalue of the normalised reduced information below this x the largest: rank-deficient
 
