@@ -228,3 +228,100 @@ def test_a_profile_whose_eqmap_is_another_cars_is_refused(tmp_path):
     f = write_profile(tmp_path / "other.toml", SIM.with_(mu=0.9, name="other"), eqmap=str(eqmap.DEFAULT_MAP))
     with pytest.raises(ProfileError, match="stale"):
         load_profile(str(f))
+
+
+@pytest.mark.slow
+def test_the_fast_reader_reads_what_the_careful_one_reads(sysid_log, tmp_path, monkeypatch):
+    from hil.fit import logread
+
+    fast = read_log(str(sysid_log))
+    monkeypatch.setattr(logread, "_fast_messages", lambda path, wanted: None)
+    slow = read_log(str(sysid_log))
+    for k in ("t", "tau_cmd", "tau_meas", "omega", "gyro_z", "ax", "ay", "live"):
+        assert np.array_equal(getattr(fast, k), getattr(slow, k), equal_nan=True), k
+    assert fast.phase == slow.phase and fast.meta == slow.meta and fast.has_accel
+    monkeypatch.undo()
+    cut = tmp_path / "cut.mcap"  # a log whose writer died: no summary, the careful reader takes it
+    cut.write_bytes(sysid_log.read_bytes()[: sysid_log.stat().st_size // 2])
+    part = read_log(str(cut))
+    assert 0.3 * fast.n < part.n < 0.7 * fast.n
+    assert np.array_equal(part.omega, fast.omega[: part.n])
+
+
+# ------------------------------------------------------------------ the sysid programs (pure)
+def test_sysid_plan_is_under_three_minutes_and_ends_with_a_brake_and_a_stop():
+    plan = manoeuvres.plan("sysid")
+    assert plan.name == "sysid" and sum(s.duration for s in plan.segments) <= 180.0
+    assert [s.kind for s in plan.segments[-2:]] == ["sysid", "stop"]
+    assert plan.segments[-2].sysid.program == "brake" and plan.segments[-2].u == 0.0
+    progs = {s.sysid.program for s in plan.segments if s.kind == "sysid"}
+    assert progs == {"relay", "steps", "chirp", "pulse", "recover", "brake"}
+    # plan overrides of the [sysid] table: a straight-only plan (the circle's hold_s is ignored here)
+    short = manoeuvres.plan("sysid", hold_s=1.0, blocks=["straight"], straight={"amps": [0.3]})
+    assert [s.sysid.program for s in short.segments[:-1]] == ["relay"] and short.segments[0].sysid.amp == 0.3
+    with pytest.raises(manoeuvres.ParamsError, match="blocks"):
+        manoeuvres.plan("sysid", blocks=["loop-the-loop"])
+
+
+def test_sysid_programs_command_what_they_say():
+    from vehicle_agent import controller as ctl
+    from vehicle_agent import sysid
+
+    def cmd(prog, u=2.0, r=0.0, t=0.0, z_u=0.0, z_r=0.0, r_prev=math.nan, u_ref=2.0, dur=10.0):
+        seg = ctl.Segment("sysid", dur, u=u_ref, sysid=prog)
+        s = ctl.ControllerState(t_seg=t, z_u=z_u, z_r=z_r, r_prev=r_prev)
+        return sysid.command(seg, s, ctl.Measurement(u, r), 0.005)
+
+    relay = sysid.Program("relay", amp=0.5, u_lo=1.0, u_hi=3.0)
+    assert cmd(relay, u=0.5)[0] == (0.5,) * 4 and cmd(relay, u=3.5)[0] == (-0.5,) * 4
+    assert cmd(relay, u=2.0, z_u=-1.0)[0] == (-0.5,) * 4  # inside the band: keeps braking
+    tau, _, _ = cmd(sysid.Program("steps", amp=0.2, period=2.0, speed=sysid.SpeedLoop(c_max=0.0)), t=0.5)
+    assert tau == (-0.2, 0.2, -0.2, 0.2)  # right wheels +: yaw to the left (r > 0)
+    tau, _, _ = cmd(sysid.Program("steps", amp=0.2, period=2.0, speed=sysid.SpeedLoop(c_max=0.0)), t=1.5)
+    assert tau == (0.2, -0.2, 0.2, -0.2)
+    pulse = sysid.Program("pulse", amp=0.35, amp_max=0.8, rate=0.4, sign=-1.0, switch_r=2.4, lead=0.12, arm_r=1.8)
+    tau, _, z_r = cmd(pulse, t=1.0, r=-1.0, r_prev=-0.99)
+    assert tau == pytest.approx((0.75, -0.75, 0.75, -0.75)) and z_r < 0  # a CW entry, its differential grown
+    assert cmd(pulse, t=5.0)[0][0] == pytest.approx(0.8)
+    seg = ctl.Segment("sysid", 2.0, sysid=pulse)
+    st = lambda z_r: ctl.ControllerState(z_r=z_r)
+    assert not sysid.finished(seg, st(0.0), ctl.Measurement(2.0, -2.0))
+    assert sysid.finished(seg, st(0.0), ctl.Measurement(2.0, -2.45))
+    assert sysid.finished(seg, st(-5.0), ctl.Measurement(2.0, -1.9))  # spinning up fast: switch early
+    assert not sysid.finished(seg, st(-5.0), ctl.Measurement(2.0, -1.5))  # not armed yet
+    tau, _, _ = cmd(sysid.Program("recover", amp=0.45, k_r=0.4, speed=sysid.SpeedLoop(c_max=0.0)), r=3.0)
+    assert tau == pytest.approx((0.45, -0.45, 0.45, -0.45))  # the damper opposes the yaw, bounded
+    tau, _, _ = cmd(sysid.Program("brake", speed=sysid.SpeedLoop(kp=1.0, ki=0.0, c_max=0.4)), u=1.0, u_ref=0.0)
+    assert tau == pytest.approx((-0.4,) * 4)
+
+
+def test_relay_band_leaves_room_for_the_reversal():
+    from vehicle_agent import sysid
+
+    k = 4.0 / (SIM.Rw * SIM.m)
+    lo, hi = sysid.relay_band(0.25, 0.7, 3.2, 2.8, k, SIM.T_m)
+    over = k * 0.25 * (0.25 / 5.6 + 2 * SIM.T_m)
+    assert lo == pytest.approx(0.7 + over) and hi == pytest.approx(3.2 - over)
+    assert sysid.relay_band(0.7, 0.7, 3.2, 2.8, k, SIM.T_m) == pytest.approx((1.95, 1.95))  # too big a swing: the middle
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("car", [dict(mu=0.68, C_alpha=58.0, T_m=0.07, Iz=0.216),
+                                 dict(mu=1.02, C_alpha=35.0, T_m=0.0175, Iz=0.144)])
+def test_sysid_on_the_corner_cars_saturates_the_tyres_inside_the_envelope(car):
+    """The no-CAN lockstep (plant + controller): the worst corners of the hidden-car box, by truth."""
+    from hil import lockstep
+    from vehicle_agent import model
+
+    cfg = manoeuvres.load_params_file()
+    plant = SIM.with_(**car)
+    recs = lockstep.run(manoeuvres.plan("sysid", cfg, SIM), manoeuvres.controller_params(cfg, SIM),
+                        lockstep.SimConfig(params=SIM, plant_params=plant, seed=1))
+    X = np.array([r.x for r in recs])
+    speed = np.hypot(X[:, 3], X[:, 4])
+    beta = np.degrees(np.abs(np.arctan2(X[:, 4], X[:, 3])))[speed > 0.5]
+    assert speed.max() < 3.6 and np.abs(X[:, 5]).max() < 3.5 and beta.max() < 35.0
+    assert abs(X[-1, 3]) < 0.02 and abs(X[-1, 5]) < 0.01
+    sat = sum(max(model.utilisation(plant, *model.tire_forces(plant, x[3], x[4], x[5], x[6:10]))) > 0.999
+              for x in X[::2])
+    assert sat * 0.01 > 1.0  # seconds at the friction limit: what identifies mu

@@ -18,6 +18,7 @@ from __future__ import annotations
 import json
 import math
 import re
+import struct
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Optional
@@ -31,6 +32,13 @@ from protocol.wire import FrameError
 _TELEMETRY = re.compile(r"drift/([^/]+)/telemetry/(feedback|torque_cmd|state)$")
 _FRAMES = re.compile(r"can/([^/]+)/frames$")
 _IMU_ID_TEXT = tuple(b'"id":%d,' % i for i in imu_node.IMU_IDS)
+assert all(t.startswith(b'"id":14') for t in _IMU_ID_TEXT)  # _is_imu_frame's quick test
+
+
+def _is_imu_frame(data: bytes) -> bool:
+    """A CAN frame record (JSON bytes) of the IMU node, told from its id text without decoding it."""
+    i = data.find(b'"id":14')
+    return i >= 0 and data[i + 7] in b"456" and data[i + 8] == 44  # 0x090..0x092 = 144..146, then a comma
 CLOSED_LOOP = 8  # protocol.odrive.AxisState.CLOSED_LOOP_CONTROL
 LIVE_STATES = ("running", "stopping")
 # metadata the fit may read; everything else (the virtual car's parameters above all) is never looked at
@@ -93,6 +101,94 @@ def _metadata(path: str) -> dict:
     return {k: run[k] for k in ALLOWED_META if k in run}
 
 
+_CHUNK = struct.Struct("<BQQQQI")  # opcode, record length, message start/end time, uncompressed size, crc
+_U32, _U64, _U16 = struct.Struct("<I"), struct.Struct("<Q"), struct.Struct("<H")
+_OP_CHUNK, _OP_MESSAGE = 0x06, 0x05
+_MSG_HEAD = 22  # channel id u16, sequence u32, log time u64, publish time u64
+
+
+def _fast_messages(path: str, wanted) -> Optional[list]:
+    """[(topic, data)] of the messages `wanted(topic)` accepts, in file order, for a finished file.
+
+    wanted(topic) is False (skip the topic), True (every message) or a predicate on the message bytes.
+    Reads the summary's chunk index, decompresses each chunk once and cuts its message records with
+    struct: ~10x faster than walking every record through the mcap library, which is most of `hil fit`'s
+    time on a 3-minute log (~600k CAN frames). None when the file has no summary (a cut or unfinished
+    file) or an unknown layout: the caller then takes protocol.mcap_log.read_messages, which reads anything.
+    """
+    from mcap.reader import make_reader
+
+    try:
+        with open(path, "rb") as f:
+            summ = make_reader(f).get_summary()
+            if summ is None or not summ.chunk_indexes:
+                return None
+            keep = {cid: (ch.topic, w) for cid, ch in summ.channels.items() for w in (wanted(ch.topic),) if w}
+            dctx = None
+            out = []
+            for ci in summ.chunk_indexes:
+                f.seek(ci.chunk_start_offset)
+                raw = f.read(ci.chunk_length)
+                op, _ln, _t0, _t1, usize, _crc = _CHUNK.unpack_from(raw, 0)
+                if op != _OP_CHUNK:
+                    return None
+                off = _CHUNK.size
+                (n,) = _U32.unpack_from(raw, off)
+                comp = raw[off + 4:off + 4 + n].decode()
+                off += 4 + n
+                (n,) = _U64.unpack_from(raw, off)
+                body = raw[off + 8:off + 8 + n]
+                if comp == "zstd":
+                    if dctx is None:
+                        import zstandard
+
+                        dctx = zstandard.ZstdDecompressor()
+                    data = dctx.decompress(body, max_output_size=usize)
+                elif comp == "":
+                    data = body
+                else:
+                    return None
+                p, end = 0, len(data)
+                while p < end:
+                    op = data[p]
+                    (ln,) = _U64.unpack_from(data, p + 1)
+                    p += 9
+                    if op == _OP_MESSAGE:
+                        k = keep.get(_U16.unpack_from(data, p)[0])
+                        if k is not None:
+                            d = data[p + _MSG_HEAD:p + ln]
+                            if k[1] is True or k[1](d):
+                                out.append((k[0], d))
+                    p += ln
+            return out
+    except Exception:  # anything unexpected in the layout: the careful reader decides
+        return None
+
+
+def _wanted(topic: str):
+    """True for the telemetry streams the fit reads, the IMU-frame test for raw CAN frames, else False."""
+    if _TELEMETRY.match(topic):
+        return True
+    return _is_imu_frame if _FRAMES.match(topic) else False
+
+
+def _messages(path: str):
+    """(topic, data) of the telemetry the fit reads and of the IMU's CAN frames."""
+    fast = _fast_messages(path, _wanted)
+    if fast is not None:
+        return fast
+    kinds: dict = {}
+
+    def slow():
+        for topic, _schema, _t, data in read_messages(path, decode=False, warn=False):
+            w = kinds.get(topic)
+            if w is None:
+                w = kinds[topic] = _wanted(topic)
+            if w is True or (w and data.__class__ is bytes and w(data)):
+                yield topic, data
+    return slow()
+
+
 def read_log(path: str, vehicle_id: Optional[str] = None) -> CarLog:
     """Read one MCAP log into a CarLog (LogError if it holds no usable telemetry)."""
     p = Path(path)
@@ -101,15 +197,17 @@ def read_log(path: str, vehicle_id: Optional[str] = None) -> CarLog:
     streams: dict[str, dict[str, list]] = {}
     imu_frames: dict[str, list] = {}
     try:
-        it = read_messages(path, decode=False, warn=False)
-        for topic, _schema, _t, data in it:
-            m = _TELEMETRY.match(topic)
-            if m:
-                streams.setdefault(m.group(1), {}).setdefault(m.group(2), []).append(data)
-                continue
-            m = _FRAMES.match(topic)
-            if m and data.__class__ is bytes and any(s in data for s in _IMU_ID_TEXT):
-                imu_frames.setdefault(m.group(1), []).append(data)
+        where: dict[str, list] = {}
+        for topic, data in _messages(path):
+            lst = where.get(topic)
+            if lst is None:
+                m = _TELEMETRY.match(topic)
+                if m:
+                    lst = streams.setdefault(m.group(1), {}).setdefault(m.group(2), [])
+                else:
+                    lst = imu_frames.setdefault(_FRAMES.match(topic).group(1), [])
+                where[topic] = lst
+            lst.append(data)
     except McapLogError as e:
         raise LogError(f"{path}: {e}") from None
     except OSError as e:

@@ -51,6 +51,9 @@ def as_json(res: FitResult) -> dict:
         "correlation": {"names": res.corr_names, "matrix": np.round(res.corr, 6).tolist()},
         "noise_rms": res.rms, "imu_bias": res.biases,
         "unidentified": {e.name: e.why for e in res.unidentified},
+        # the reported std is the larger of the two (solve.py's module docstring)
+        "std_jacobian": {e.name: e.std_jacobian for e in res.estimates.values() if e.identified},
+        "std_cluster": {e.name: e.std_cluster for e in res.estimates.values() if e.identified},
     }
     return out
 
