@@ -110,6 +110,10 @@ def cmd_run(a) -> int:
         print(f"hil run: the {a.scenario} was not flown (the agent refused it); the log {a.out} shows why",
               file=sys.stderr)
         return 1
+    if a.scenario == "sysid":
+        if not a.quiet:
+            print(f"identification log {a.out}: fit it with hil fit {a.out}")
+        return 0
     return 0 if a.quiet else _print_report("hil run", a.out)
 
 
@@ -181,7 +185,8 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Run a manoeuvre with the vehicle agent's control loop and the emulated motor "
                        "controllers and IMU exchanging real CAN frames on an in-process bus, on one simulated "
                        "clock. Logs truth, telemetry and every CAN frame to MCAP; prints the paper's table.")
-    p.add_argument("scenario", choices=["circle", "figure-eight"], help="manoeuvre to fly")
+    p.add_argument("scenario", choices=["circle", "figure-eight", "sysid"],
+                   help="manoeuvre to fly (sysid: the identification manoeuvre for hil fit)")
     p.add_argument("--seed", type=at.seed, default=0, help="noise seed >= 0 (same seed -> byte-identical log)")
     p.add_argument("--out", type=at.output_file, default="run.mcap", help="MCAP log to write (default run.mcap)")
     p.add_argument("--vehicle", type=at.vehicle_id, default="car0", help="vehicle id (default car0)")
@@ -209,7 +214,8 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Run plant + emulators + vehicle agent in this process on a python-can virtual "
                        "bus, a ground-station process recording MCAP and streaming to Rerun over loopback Zenoh, "
                        "command the manoeuvre over Zenoh, stop cleanly and print the paper's table.")
-    p.add_argument("--manoeuvre", choices=["circle", "figure-eight"], default="figure-eight", help="what to fly")
+    p.add_argument("--manoeuvre", choices=["circle", "figure-eight", "sysid"], default="figure-eight",
+                   help="what to fly (sysid: the identification manoeuvre for hil fit)")
     p.add_argument("--duration", type=at.positive_float, default=40.0,
                    help="longest time to wait for the manoeuvre [s] (> 0)")
     p.add_argument("--out", type=at.output_dir, default=None, help="run directory (default runs/demo-<time>/ here)")
@@ -253,12 +259,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_report)
 
     from .fault_matrix import add_faults_parser
+    from .fit.cli import add_fit_parser
     from .replay import add_replay_parser
     from .sweep.cli import add_sweep_parser
 
     add_replay_parser(sub)
     add_faults_parser(sub)
     add_sweep_parser(sub)
+    add_fit_parser(sub)
     add_debug_flag(ap)
     return ap
 

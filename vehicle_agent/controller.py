@@ -15,14 +15,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
-from typing import Optional, Sequence
+from typing import Any, Optional, Sequence
 
-from . import stop_phase
+from . import stop_phase, sysid
 from .stop_phase import StopParams, StopState
 
 Vec4 = tuple[float, float, float, float]
 
-PHASES = ("idle", "accelerate", "pulse", "hold", "stop")
+PHASES = ("idle", "accelerate", "pulse", "hold", "stop", "sysid")
 
 
 def _sat(x: float, lim: float) -> float:
@@ -74,7 +74,8 @@ class Segment:
     kind: "accelerate" (speed up straight to u), "pulse" (differential torque
     toward the sign of r until |r| reaches switch_r), "hold" (regulate the
     equilibrium (u, beta, r) with feedforward tau_star), "stop" (recover, brake
-    to rest, hold, then idle: vehicle_agent/stop_phase.py; duration is its upper bound).
+    to rest, hold, then idle: vehicle_agent/stop_phase.py; duration is its upper bound),
+    "sysid" (an identification program, vehicle_agent/sysid.py; u is its speed target).
     """
 
     kind: str
@@ -87,6 +88,7 @@ class Segment:
     w_r: Vec4 = (0.0, 0.0, -1.0, 1.0)
     gains: "Gains | None" = None  # per-equilibrium gains; None -> ControllerParams.gains
     pulse: "Pulse | None" = None  # pulse shape; None -> ControllerParams.pulse
+    sysid: Any = None  # sysid.Program of a "sysid" segment
 
 
 @dataclass(frozen=True)
@@ -183,6 +185,8 @@ def _raw_command(cp: ControllerParams, seg: Segment, s: ControllerState, m: Meas
         d_r = _sat(g.kp_r * e_r + g.ki_r * z_r - g.kd_r * dr, g.tau_r_bar)
         raw = tuple(seg.tau_star[i] + seg.w_u[i] * d_u + seg.w_r[i] * d_r for i in range(4))
         return raw, z_u, z_r
+    if seg.kind == "sysid":
+        return sysid.command(seg, s, m, dt)
     return (0.0, 0.0, 0.0, 0.0), 0.0, 0.0  # stop
 
 
@@ -196,6 +200,8 @@ def _advance(plan: Plan, cp: ControllerParams, s: ControllerState, m: Measuremen
         nxt = s.t_seg >= seg.duration or (m.r * math.copysign(1.0, seg.r) >= (seg.pulse or cp.pulse).switch_r)
     elif seg.kind == "stop":  # the stop law ends itself at rest; the duration is its bound
         nxt = s.t_seg >= seg.duration or (s.stop is not None and s.stop.sub == "idle")
+    elif seg.kind == "sysid":
+        nxt = s.t_seg >= seg.duration or sysid.finished(seg, s, m)
     else:
         nxt = s.t_seg >= seg.duration
     if not nxt:

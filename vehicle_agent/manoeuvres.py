@@ -19,14 +19,14 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
-from . import equilibrium
+from . import equilibrium, sysid
 from .config_check import ParamsError, check_controller_config
 from .controller import ControllerParams, Gains, Plan, Pulse, Segment
 from .stop_phase import StopParams
 from .params import SIM, VehicleParams
 
 DEFAULT_PARAMS_FILE = Path(__file__).with_name("controller_params.toml")
-MANOEUVRES = ("circle", "figure-eight")
+MANOEUVRES = ("circle", "figure-eight", "sysid")
 
 
 def load_params_file(path: str | Path | None = None) -> dict[str, Any]:
@@ -72,11 +72,12 @@ def stop_params(cfg: dict, p: VehicleParams = SIM, tau_max: float = math.inf) ->
 
 @lru_cache(maxsize=64)
 def _tau_star(u: float, beta: float, r: float, p: VehicleParams):
-    """tau* from the shipped equilibrium map when it covers the point, else solved (at start-up only)."""
+    """tau* from the car's equilibrium map (a profile file's, else the shipped one) when it covers the point,
+    else solved (at start-up only)."""
     from . import eqmap
 
     try:
-        m = eqmap.load_default(p)
+        m = eqmap.map_for(p)
         if abs(abs(r) - m.r) < 1e-9:
             return tuple(float(x) for x in m.tau(u, beta, 1 if r > 0 else -1))
     except (eqmap.MapError, OSError, ValueError):
@@ -89,6 +90,8 @@ def plan(name: str, cfg: dict | None = None, p: VehicleParams = SIM, **over) -> 
     if name not in MANOEUVRES:
         raise ValueError(f"unknown manoeuvre {name!r}; known: {', '.join(MANOEUVRES)}")
     cfg = cfg or load_params_file()
+    if name == "sysid":
+        return _sysid_plan(cfg, p, over)
     try:
         m = {**cfg[name], **over}
         gains = _build(Gains, dict(m.get("gains", {})), f"{name}.gains")
@@ -112,3 +115,14 @@ def plan(name: str, cfg: dict | None = None, p: VehicleParams = SIM, **over) -> 
         ]
     segs.append(Segment("stop", stop_s))
     return Plan(name, tuple(segs))
+
+
+def _sysid_plan(cfg: dict, p: VehicleParams, over: dict) -> Plan:
+    """The identification manoeuvre (vehicle_agent/sysid.py) from the [sysid] table."""
+    if "sysid" not in cfg:
+        raise ParamsError("the controller parameter file has no [sysid] table")
+    cp = controller_params(cfg, p)
+    try:
+        return Plan("sysid", tuple(sysid.build(cfg["sysid"], p, cp.slew, Segment, over)))
+    except sysid.SysidError as e:
+        raise ParamsError(str(e)) from None

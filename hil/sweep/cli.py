@@ -13,6 +13,8 @@ import sys
 import time
 from typing import Optional
 
+from protocol import argtypes as at
+
 from .spec import DESIGNS, KEEPS, RUNNERS, SCENARIOS, SpecError, SweepSpec, parse_range
 
 EXIT_USAGE = 2
@@ -113,8 +115,8 @@ def add_sweep_parser(subparsers) -> argparse.ArgumentParser:
                    help="hold phase length [s] (default: the parameter file's); must exceed the 1 s settling window")
     p.add_argument("--design", choices=DESIGNS, default="sobol",
                    help="sobol (default; a longer campaign extends a shorter one) or lhs (Latin hypercube)")
-    p.add_argument("--design-seed", type=int, default=0, help="seed of the scrambled design (default 0)")
-    p.add_argument("--out", required=True, metavar="DIR", help="campaign directory (created; resumed if it exists)")
+    p.add_argument("--design-seed", type=at.seed, default=0, help="seed of the scrambled design (default 0)")
+    p.add_argument("--out", type=at.output_dir, required=True, metavar="DIR", help="campaign directory (created; resumed if it exists)")
     p.set_defaults(func=cmd_sweep)
     return p
 
