@@ -90,6 +90,7 @@ class RunConfig:
     params: VehicleParams = SIM  # agent's model
     plant_params: Optional[VehicleParams] = None
     estimator: str = "ukf"
+    controller: str = "robust"  # "robust" | "paper" (vehicle_agent/robust_hold.py)
     heartbeat_hz: float = 10.0
     arm_at: float = 0.6  # s: after the gyro calibration window
     start_at: float = 0.8
@@ -126,7 +127,7 @@ class LockstepRun:
         self.log = RunLog(out, rc.vehicle_id, metadata={
             "controller_file": cfile, "controller_sha256": csha, "safety_file": sfile, "safety_sha256": ssha,
             "scenario": rc.scenario, "seed": rc.seed, "runner": "hil run (lockstep over CAN)", "imu": rc.imu,
-            "imu_latency_s": rc.imu_latency_s, "estimator": rc.estimator, "control_hz": rc.control_hz,
+            "imu_latency_s": rc.imu_latency_s, "estimator": rc.estimator, "controller": rc.controller, "control_hz": rc.control_hz,
             "plant_hz": rc.plant_hz, "profile": rc.params.name, "plan_overrides": _json.dumps(rc.plan_overrides),
             "faults": " ".join(str(f) for f in rc.faults),
             "plant_mu": (rc.plant_params or rc.params).mu, "plant_C_alpha": (rc.plant_params or rc.params).C_alpha,
@@ -146,7 +147,8 @@ class LockstepRun:
         self.link = LockstepLink(self._on_publish, self._on_command,
                                  clock_ns=lambda: int(round(self.clock.now() * 1e9)), vehicle_id=rc.vehicle_id)
         self.agent = Agent(AgentConfig(vehicle_id=rc.vehicle_id, control_hz=rc.control_hz, params=p,
-                                       estimator=rc.estimator, plan_overrides=tuple(rc.plan_overrides.items()),
+                                       estimator=rc.estimator, controller=rc.controller,
+                                       plan_overrides=tuple(rc.plan_overrides.items()),
                                        controller_file=rc.controller_file, safety_file=rc.safety_file),
                            self.io, self.link, self.clock)
         self.progress = progress

@@ -104,6 +104,9 @@ class Plan:
 
     name: str
     segments: tuple[Segment, ...]
+    # what the plan build had to change, e.g. a drift that is not feasible on the profile (the agent
+    # publishes these as events when the manoeuvre starts)
+    notes: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -120,11 +123,14 @@ class ControllerState:
 
 @dataclass(frozen=True)
 class Measurement:
-    """What the controller may use: measured u and bias-corrected r (beta only with beta_feedback)."""
+    """What the controller may use: measured u and bias-corrected r (beta only with beta_feedback).
+
+    beta_std is the estimator's 1-sigma on beta; only the robust hold (vehicle_agent/robust_hold.py) reads it."""
 
     u: float
     r: float
     beta: float = math.nan
+    beta_std: float = math.nan
 
 
 def phase(plan: Plan, s: ControllerState) -> str:
@@ -196,6 +202,15 @@ def _advance(plan: Plan, cp: ControllerParams, s: ControllerState, m: Measuremen
     return replace(s, seg=s.seg + 1, t_seg=0.0, z_u=0.0, z_r=0.0, u_prev=math.nan, r_prev=math.nan)
 
 
+advance = _advance  # public for vehicle_agent.robust_hold, which shares the phase logic
+
+
+def limit(cp: ControllerParams, tau_c: Vec4, raw: Sequence[float], dt: float) -> Vec4:
+    """The command from a raw request: magnitude limit, then slew limit (eqs. command_*_limit)."""
+    delta = cp.slew * dt
+    return tuple(tau_c[i] + _sat(_sat(raw[i], cp.tau_max) - tau_c[i], delta) for i in range(4))
+
+
 def step(cp: ControllerParams, plan: Plan, s: ControllerState, m: Measurement, dt: float):
     """One control period: returns (new_state, tau_cmd)."""
     if not s.done:
@@ -205,9 +220,6 @@ def step(cp: ControllerParams, plan: Plan, s: ControllerState, m: Measurement, d
         z_u = z_r = 0.0
     else:
         raw, z_u, z_r = _raw_command(cp, plan.segments[s.seg], s, m, dt)
-    delta = cp.slew * dt
-    tau_c = tuple(
-        s.tau_c[i] + _sat(_sat(raw[i], cp.tau_max) - s.tau_c[i], delta) for i in range(4)
-    )
+    tau_c = limit(cp, s.tau_c, raw, dt)
     s = replace(s, t_seg=s.t_seg + dt, z_u=z_u, z_r=z_r, tau_c=tau_c, u_prev=m.u, r_prev=m.r)
     return s, tau_c

@@ -19,6 +19,7 @@ from protocol import messages as msg
 
 from . import controller as ctl
 from . import manoeuvres
+from . import robust_hold
 from . import safety
 from .can_io import CanIO
 from .params import SIM, VehicleParams
@@ -42,6 +43,7 @@ class AgentConfig:
     estimator: str = "ukf"  # "ukf" | "none": what feeds beta_est and the supervisor's envelope
     safety_beta: str = "ukf"  # "ukf" | "integrator": which beta estimate the supervisor checks
     beta_feedback: bool = False  # the paper's controller is open-beta
+    controller: str = "robust"  # "robust" (vehicle_agent/robust_hold.py) | "paper" (the paper's open-beta law)
     gyro_calib_s: float = 0.5  # average the gyro this long at standstill before arming
     feedback_fresh_s: float = 0.02
     can_stats_every: int = 20  # publish CAN statistics every N periods
@@ -73,6 +75,12 @@ class Agent:
         pfile = manoeuvres.load_params_file(cfg.controller_file)
         self.cp = replace(manoeuvres.controller_params(pfile, p), beta_feedback=cfg.beta_feedback)
         self.plans = {name: manoeuvres.plan(name, pfile, p, **dict(cfg.plan_overrides)) for name in MANOEUVRE_VERBS}
+        if cfg.controller not in robust_hold.CONTROLLERS:
+            raise ValueError(f"controller {cfg.controller!r}: must be one of {', '.join(robust_hold.CONTROLLERS)}")
+        # the robust hold's gains, designed now for every hold (never inside a control period)
+        self.rp = robust_hold.robust_params(pfile)
+        self.designs = {k: robust_hold.design_plan(pl, p, self.rp, self.dt) for k, pl in self.plans.items()}
+        self.rs: Optional[robust_hold.RobustState] = None
         self.limits = limits or safety.load_limits(cfg.safety_file, p)
         self.sup = safety.initial()
         self.plan: Optional[ctl.Plan] = None
@@ -96,6 +104,7 @@ class Agent:
             self.est = SideslipUKF(p, dt=self.dt)
             self._integrator = BetaIntegrator()
         self.last_out: Optional[safety.SafetyOutput] = None
+        self._ctl_events: list[tuple[str, str]] = []  # (level, text) from the controller, published this period
         self.stopped = False
         self._t_prev: Optional[float] = None
         self.step_dt = self.dt
@@ -209,6 +218,8 @@ class Agent:
                 estop_src = "zenoh"
             if sv == "start":
                 self.plan, self.cs = self.plans[v], ctl.ControllerState()
+                self.rs = robust_hold.start(self.plan) if self.cfg.controller == "robust" else None
+                self._ctl_events = [("warn", n) for n in self.plan.notes]
         m = self._measure(t)
         self.meas = m
         self._calibrate(m)
@@ -219,10 +230,21 @@ class Agent:
         if self.plan is not None and running:
             if "stop" in verbs:  # jump to the plan's stop segment
                 self.cs = replace(self.cs, seg=len(self.plan.segments) - 1, t_seg=0.0)
-            beta_m = self.est_out.beta if (self.cp.beta_feedback and self.est_out) else math.nan
+                if self.rs is not None:
+                    self.rs = replace(self.rs, inner=self.cs, mode="paper")
             u_c = m.u if math.isfinite(m.u) else 0.0
             r_c = m.r if math.isfinite(m.r) else 0.0
-            self.cs, tau_req = ctl.step(self.cp, self.plan, self.cs, ctl.Measurement(u_c, r_c, beta_m), self.step_dt)
+            if self.rs is not None:
+                e = self.est_out
+                mr = ctl.Measurement(u_c, r_c, e.beta if e else math.nan, e.beta_std if e else math.nan)
+                self.rs, tau_req = robust_hold.step(self.rp, self.cp, self.designs[self.plan.name], self.rs, mr,
+                                                    self.step_dt)
+                self.cs = self.rs.inner
+                self._ctl_events.extend(self.rs.events)
+            else:
+                beta_m = self.est_out.beta if (self.cp.beta_feedback and self.est_out) else math.nan
+                self.cs, tau_req = ctl.step(self.cp, self.plan, self.cs, ctl.Measurement(u_c, r_c, beta_m),
+                                            self.step_dt)
             if self.cs.done and "stop" not in verbs and self.sup.state == safety.State.RUNNING:
                 verbs.append("stop")  # the manoeuvre is over: ramp out and stay armed
         else:
@@ -246,7 +268,7 @@ class Agent:
         self._apply(out, t, estop_now)
         self._answer(pending, out)
         if self.sup.state not in (safety.State.RUNNING, safety.State.STOPPING):
-            self.plan = None
+            self.plan = self.rs = None
         self._publish(t, out, m, tau_req)
         self.last_out = out
         self.k += 1
@@ -276,7 +298,7 @@ class Agent:
                 pc.reply(ev.kind != safety.Kind.REFUSED, ev.reason)
 
     def _set_params(self, args: dict) -> tuple[bool, str]:
-        allowed = {"beta_feedback": bool, "safety_beta": str}
+        allowed = {"beta_feedback": bool, "safety_beta": str, "controller": str}
         if self.sup.state in (safety.State.RUNNING, safety.State.STOPPING):
             return False, "set-params refused while running"
         bad = [k for k in args if k not in allowed or not isinstance(args[k], allowed[k])]
@@ -284,6 +306,8 @@ class Agent:
             return False, f"set-params: unknown or mistyped keys {bad}; settable: {sorted(allowed)}"
         if "safety_beta" in args and args["safety_beta"] not in ("ukf", "integrator"):
             return False, "set-params: safety_beta must be 'ukf' or 'integrator'"
+        if "controller" in args and args["controller"] not in robust_hold.CONTROLLERS:
+            return False, f"set-params: controller must be one of {list(robust_hold.CONTROLLERS)}"
         self.cfg = replace(self.cfg, **args)
         if "beta_feedback" in args:
             self.cp = replace(self.cp, beta_feedback=args["beta_feedback"])
@@ -295,7 +319,10 @@ class Agent:
         t_ns = self._t_ns(t)
         plan, cs = self.plan, self.cs
         ph = ctl.phase(plan, cs) if plan is not None else "idle"
-        ref = ctl.reference(plan, cs) if plan is not None else (0.0, 0.0, 0.0)
+        if self.rs is not None:  # the reference actually flown (moved where the commanded drift is not feasible)
+            ref = robust_hold.reference(self.rs)
+        else:
+            ref = ctl.reference(plan, cs) if plan is not None else (0.0, 0.0, 0.0)
         e = self.est_out
         fin = lambda x: x if (x is not None and math.isfinite(x)) else None
         L.publish(msg.State(
@@ -319,6 +346,9 @@ class Agent:
             L.publish(msg.Safety(t_ns=t_ns, seq=self._next_seq("safety"), state=out.state.value,
                                  reason=self.sup.fault_reason or (ev.reason if ev else out.state.value),
                                  event=ev.kind if ev else None))
+        for level, text in self._ctl_events:
+            L.publish(msg.Event(t_ns=t_ns, seq=self._next_seq("event"), level=level, source="controller", text=text))
+        self._ctl_events = []
         for ev in out.events:
             level = "error" if ev.to_state == safety.State.FAULTED else (
                 "warn" if ev.kind in (safety.Kind.REFUSED, safety.Kind.LINK) else "info")

@@ -86,7 +86,18 @@ def plan(name: str, cfg: dict | None = None, p: VehicleParams = SIM, **over) -> 
         accel_s, pulse_s, hold_s, stop_s = (float(m[k]) for k in ("accel_s", "pulse_s", "hold_s", "stop_s"))
     except KeyError as e:
         raise ParamsError(f"[{name}] is missing {e}") from None
-    tau = _tau_star(u, beta, r, p)
+    notes: tuple[str, ...] = ()
+    try:
+        tau = _tau_star(u, beta, r, p)
+    except equilibrium.InfeasibleEquilibrium:
+        # the profile's car cannot hold the commanded drift: fly the nearest one (vehicle_agent/feasible.py)
+        from .feasible import nearest_drift
+
+        e = nearest_drift(u, beta, r, p)
+        notes = (f"{name}: the commanded drift (u {u:.2f} m/s, beta {math.degrees(beta):.1f} deg, r {r:.2f} rad/s) "
+                 f"is not feasible on profile {p.name!r}; flying the nearest feasible drift, r {e.r:.3f} rad/s "
+                 f"(same u and beta)",)
+        tau, r = e.tau, e.r
     hold = dict(w_u=w_u, w_r=w_r, gains=gains)
     segs = [
         Segment("accelerate", accel_s, u=u),
@@ -99,4 +110,4 @@ def plan(name: str, cfg: dict | None = None, p: VehicleParams = SIM, **over) -> 
             Segment("hold", hold_s, u=u, beta=-beta, r=-r, tau_star=equilibrium.mirror_tau(tau), **hold),
         ]
     segs.append(Segment("stop", stop_s))
-    return Plan(name, tuple(segs))
+    return Plan(name, tuple(segs), notes)
