@@ -18,7 +18,8 @@ def cmd_sim(a) -> int:
     print(f"hil sim {a.scenario}: seed {a.seed}, noise {'on' if a.noise == 'on' else 'off'} -> {a.out}",
           file=sys.stderr)
     run_sim(a.scenario, a.out, seed=a.seed, noise=a.noise == "on", vehicle_id=a.vehicle, params=a.profile,
-            plant_params=_plant_params(a), control_hz=a.control_hz, progress=None if a.quiet else _progress)
+            plant_params=_plant_params(a), control_hz=a.control_hz, progress=None if a.quiet else _progress,
+            controller=a.controller)
     if not a.quiet:
         print(report(a.out)[0])
     return 0
@@ -103,6 +104,14 @@ def add_car_args(p: argparse.ArgumentParser) -> None:
                    help="alias of --plant C_alpha=VALUE [N/rad]")
 
 
+def add_controller_arg(p: argparse.ArgumentParser, sim: bool = False) -> None:
+    """--controller robust|paper (DESIGN.md: cars that differ); paper is the paper's open-beta law, bit for bit."""
+    extra = (" In hil sim (no estimator) robust reads the true sideslip plus 0.2 deg noise." if sim else "")
+    p.add_argument("--controller", choices=["robust", "paper"], default="robust",
+                   help="drift hold law: robust (paper capture, then integral action on u, beta and r with all "
+                   "four torques; default) or paper (the paper's open-beta law)." + extra)
+
+
 def cmd_run(a) -> int:
     from .can_lockstep import LockstepRun, RunConfig
     from .report import report
@@ -114,9 +123,10 @@ def cmd_run(a) -> int:
         return 2
     rc = RunConfig(scenario=a.scenario, seed=a.seed, vehicle_id=a.vehicle, control_hz=a.control_hz, imu=a.imu,
                    imu_latency_s=a.imu_latency_ms * 1e-3, params=a.profile, plant_params=_plant_params(a),
-                   estimator=a.estimator,
+                   estimator=a.estimator, controller=a.controller,
                    bus_interface=a.bus, faults=faults)
-    print(f"hil run {a.scenario}: seed {a.seed}, imu {a.imu}, bus {a.bus}, estimator {a.estimator} -> {a.out}",
+    print(f"hil run {a.scenario}: seed {a.seed}, imu {a.imu}, bus {a.bus}, estimator {a.estimator}, "
+          f"controller {a.controller} -> {a.out}",
           file=sys.stderr)
     run = LockstepRun(rc, out=a.out, progress=None if a.quiet else _progress)
     replies = run.run()
@@ -155,7 +165,7 @@ def cmd_demo(a) -> int:
 
     try:
         r = run_demo(a.manoeuvre, a.duration, a.out, a.headless, a.seed, a.imu, hold_s=a.hold, params=a.profile,
-                     plant_params=_plant_params(a))
+                     plant_params=_plant_params(a), controller=a.controller)
     except (RuntimeError, OSError, ValueError) as e:
         print(f"hil demo: {e}", file=sys.stderr)
         return 1
@@ -184,6 +194,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--vehicle", default="car0", help="vehicle id in the log's topics (default car0)")
     p.add_argument("--control-hz", type=int, default=200, help="controller rate (default 200; plant runs at 1 kHz)")
     add_car_args(p)
+    add_controller_arg(p, sim=True)
     p.add_argument("--quiet", action="store_true", help="no progress and no table")
     p.set_defaults(func=cmd_sim)
 
@@ -202,6 +213,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--imu-latency-ms", type=float, default=0.0, help="delay on every IMU sample [ms]")
     add_car_args(p)
     p.add_argument("--estimator", choices=["ukf", "none"], default="ukf", help="agent's sideslip estimator")
+    add_controller_arg(p)
     p.add_argument("--bus", choices=["lockstep", "virtual"], default="lockstep",
                    help="python-can interface: lockstep (no threads, fast) or virtual (python-can's)")
     p.add_argument("--fault", action="append", default=[], metavar="KIND[:WHEEL]@T[+DURATION]",
@@ -225,6 +237,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--imu", choices=["ideal", "default", "realistic"], default="default", help="IMU model")
     p.add_argument("--hold", type=float, default=None, help="hold phase length [s] (default: the parameter file's)")
     add_car_args(p)
+    add_controller_arg(p)
     p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser("plant", help="only the virtual car (plant + ODrive and IMU emulators), in real time",

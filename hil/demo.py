@@ -33,7 +33,8 @@ def _gs(*args: str) -> list[str]:
 
 def run_demo(manoeuvre: str = "figure-eight", duration: float = 40.0, out: Optional[str] = None,
              headless: bool = True, seed: int = 0, imu: str = "default", vehicle: str = "car0",
-             log=print, hold_s: Optional[float] = None, params=None, plant_params=None) -> dict:
+             log=print, hold_s: Optional[float] = None, params=None, plant_params=None,
+             controller: str = "robust") -> dict:
     from vehicle_agent.can_io import CanIO, open_bus
     from vehicle_agent.clock import MonotonicClock
     from vehicle_agent.loop import Agent, AgentConfig
@@ -63,7 +64,7 @@ def run_demo(manoeuvre: str = "figure-eight", duration: float = 40.0, out: Optio
     link = AgentLink(LinkConfig(vehicle_id=vehicle, listen=(ep,)), clock_ns=lambda: int(clock.now() * 1e9))
     over = (("hold_s", hold_s),) if hold_s else ()
     driver = ODriveDriver(gear_ratio=params.gear_ratio, wheel_dir=params.wheel_dir, wheel_tau_max=params.tau_max)
-    agent = Agent(AgentConfig(vehicle_id=vehicle, params=params, plan_overrides=over), CanIO(open_bus(chan), driver),
+    agent = Agent(AgentConfig(vehicle_id=vehicle, params=params, plan_overrides=over, controller=controller), CanIO(open_bus(chan), driver),
                   link, clock)
     agent_step = agent.step
 

@@ -48,15 +48,30 @@ class Record:
     ay_m: float
 
 
+BETA_SIGMA = 0.0035  # rad (0.2 deg): the robust hold's sideslip "estimate" here is the truth plus this noise
+
+
 def run(plan: ctl.Plan, cp: ctl.ControllerParams, cfg: SimConfig = SimConfig(),
-        on_record: Optional[Callable[[Record], None]] = None, max_time: float | None = None) -> list[Record]:
-    """Run `plan` to completion (or max_time) and return one record per control period."""
+        on_record: Optional[Callable[[Record], None]] = None, max_time: float | None = None,
+        robust=None) -> list[Record]:
+    """Run `plan` to completion (or max_time) and return one record per control period.
+
+    robust = (RobustParams, designs) flies vehicle_agent.robust_hold instead of the paper's law. There is
+    no estimator in this loop, so it reads the true sideslip plus BETA_SIGMA noise (a second generator
+    seeded from cfg.seed: the paper's runs keep their noise stream bit for bit)."""
     plant = Plant(cfg.plant_params or cfg.params)
     sens = SimSensors(cfg.noise, cfg.seed)
     dt_c = 1.0 / cfg.control_hz
     dt_p = 1.0 / cfg.plant_hz
     n_sub = cfg.substeps
     cs = ctl.ControllerState()
+    if robust is not None:
+        from vehicle_agent import robust_hold
+
+        rp, designs = robust
+        rs = robust_hold.start(plan)
+        beta_rng = np.random.default_rng([cfg.seed, 12])
+        beta_sd = BETA_SIGMA if cfg.noise.u_sigma > 0 else 0.0
     recs: list[Record] = []
     total = sum(s.duration for s in plan.segments) if max_time is None else max_time
     n_steps = int(round(total / dt_c))
@@ -65,8 +80,14 @@ def run(plan: ctl.Plan, cp: ctl.ControllerParams, cfg: SimConfig = SimConfig(),
         x = plant.x
         ax, ay = plant.accel()
         u_m, r_m, ax_m, ay_m = sens.measure(x[3], x[5], ax, ay)
-        cs, tau_cmd = ctl.step(cp, plan, cs, ctl.Measurement(u_m, r_m), dt_c)
-        rec = Record(t, list(x), tau_cmd, ctl.phase(plan, cs), ctl.reference(plan, cs), u_m, r_m, ax_m, ay_m)
+        if robust is None:
+            cs, tau_cmd = ctl.step(cp, plan, cs, ctl.Measurement(u_m, r_m), dt_c)
+            ref = ctl.reference(plan, cs)
+        else:
+            b_m = math.atan2(x[4], x[3]) + beta_sd * beta_rng.standard_normal()
+            rs, tau_cmd = robust_hold.step(rp, cp, designs, rs, ctl.Measurement(u_m, r_m, b_m, BETA_SIGMA), dt_c)
+            cs, ref = rs.inner, robust_hold.reference(rs)
+        rec = Record(t, list(x), tau_cmd, ctl.phase(plan, cs), ref, u_m, r_m, ax_m, ay_m)
         recs.append(rec)
         if on_record:
             on_record(rec)

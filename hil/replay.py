@@ -352,6 +352,7 @@ class ReplayOptions:
     control_hz: Optional[int] = None
     plan_overrides: Optional[dict] = None
     safety_file: Optional[str] = None
+    controller: Optional[str] = None  # "robust" | "paper"
 
 
 @dataclass
@@ -523,6 +524,9 @@ def agent_config(log: ReplayLog, opts: ReplayOptions) -> tuple[dict, list[str]]:
     cfg = {
         "control_hz": pick("control_hz", opts.control_hz, 200, lambda s: int(float(s))),
         "estimator": pick("estimator", opts.estimator, "ukf", str),
+        # logs older than issue 12 have no "controller" key: they were flown with the paper's law; a CAN
+        # capture has no metadata at all and comes from the agent's default
+        "controller": pick("controller", opts.controller, "paper" if log.kind == "mcap" else "robust", str),
         "plan_overrides": opts.plan_overrides if opts.plan_overrides is not None else (
             _meta_literal(meta, "plan_overrides") or {}),
     }
@@ -597,6 +601,7 @@ def agent_replay(log: ReplayLog, opts: Optional[ReplayOptions] = None) -> AgentR
         clock = SimClock(min(0.0, times[0] / 1e9))  # the lockstep runner's clock starts at 0
         try:
             agent = Agent(AgentConfig(vehicle_id=log.vehicle_id, control_hz=hz, params=p, estimator=cfg["estimator"],
+                                      controller=cfg["controller"],
                                       plan_overrides=tuple(cfg["plan_overrides"].items()), controller_file=cfile,
                                       safety_file=opts.safety_file), io, link, clock)
         except (ParamsError, ValueError, TypeError, KeyError) as e:
@@ -1022,6 +1027,7 @@ def run_config_from_log(log: ReplayLog, opts: Optional[ReplayOptions] = None):
                      control_hz=cfg["control_hz"], plant_hz=cc.plant_hz, imu=meta.get("imu", "default"),
                      imu_latency_s=float(meta.get("imu_latency_s", 0.0)), params=p,
                      plant_params=cc.params if cc.params != p else None, estimator=cfg["estimator"],
+                     controller=cfg["controller"],
                      heartbeat_hz=hb_hz, arm_at=first["arm"] / 1e9, start_at=first[scen] / 1e9,
                      faults=_parse_faults(meta), plan_overrides=dict(cfg["plan_overrides"]))
 
@@ -1049,7 +1055,8 @@ def closed_loop_rerun(log: ReplayLog, opts: Optional[ReplayOptions] = None, out:
         run = LockstepRun(rc, out=out)
         try:
             run.agent = Agent(AgentConfig(vehicle_id=rc.vehicle_id, control_hz=rc.control_hz, params=rc.params,
-                                          estimator=rc.estimator, plan_overrides=tuple(rc.plan_overrides.items()),
+                                          estimator=rc.estimator, controller=rc.controller,
+                                          plan_overrides=tuple(rc.plan_overrides.items()),
                                           controller_file=cfile, safety_file=opts.safety_file),
                               run.io, run.link, run.clock)
         except (ParamsError, ValueError, TypeError, KeyError) as e:
@@ -1210,6 +1217,8 @@ def add_replay_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--estimator", choices=["ukf", "none"], default=None,
                    help="agent's estimator (default: the log's metadata, else ukf)")
     p.add_argument("--control-hz", type=int, default=None, help="agent rate (default: metadata, else 200)")
+    p.add_argument("--controller", choices=["robust", "paper"], default=None,
+                   help="agent's drift hold law (default: the log's metadata; a log without it: paper)")
     p.add_argument("--plan-override", action="append", default=[], metavar="KEY=NUMBER",
                    help="manoeuvre table override the run used, e.g. hold_s=2 (default: metadata)")
     p.add_argument("--tol", action="append", default=[], metavar="KEY=NUMBER",
@@ -1245,7 +1254,8 @@ def _cmd_replay(a) -> int:
                        scenario=a.scenario)
     plan_over = _parse_kv(a.plan_override, "--plan-override") or None
     opts = ReplayOptions(controller_file=a.controller_file, controller_overrides=_parse_set(a.set) or None,
-                         estimator=a.estimator, control_hz=a.control_hz, plan_overrides=plan_over)
+                         estimator=a.estimator, control_hz=a.control_hz, plan_overrides=plan_over,
+                         controller=a.controller)
     tol = _parse_kv(a.tol, "--tol")
     ok = True
     summary: dict[str, Any] = {"log": a.log, "kind": log.kind, "truncated": log.truncation is not None}

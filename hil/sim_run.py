@@ -16,16 +16,25 @@ from .sensors import NoiseParams
 
 def run_sim(scenario: str, out: str, seed: int = 0, noise: bool = True, vehicle_id: str = "car0",
             params: VehicleParams = SIM, plant_params: Optional[VehicleParams] = None,
-            control_hz: int = 200, plant_hz: int = 1000, progress=None, **plan_over):
+            control_hz: int = 200, plant_hz: int = 1000, progress=None, controller: str = "robust", **plan_over):
     cfg = manoeuvres.load_params_file()
     plan = manoeuvres.plan(scenario, cfg, params, **plan_over)
     cp = manoeuvres.controller_params(cfg, params)
+    robust = None
+    if controller == "robust":
+        from vehicle_agent import robust_hold
+
+        rp = robust_hold.robust_params(cfg)
+        robust = (rp, robust_hold.design_plan(plan, params, rp, 1.0 / control_hz))
+    elif controller != "paper":
+        raise ValueError(f"controller {controller!r}: must be robust or paper")
     sc = lockstep.SimConfig(plant_hz=plant_hz, control_hz=control_hz, seed=seed,
                             noise=NoiseParams() if noise else NoiseParams.off(),
                             params=params, plant_params=plant_params)
     log = RunLog(out, vehicle_id, metadata={"scenario": scenario, "seed": seed, "noise": noise,
                                             "runner": "hil sim (lockstep, no CAN)", "profile": params.name,
                                             "control_hz": control_hz, "plant_hz": plant_hz,
+                                            "controller": controller,
                                             **car_metadata(params, plant_params)})
     total = sum(s.duration for s in plan.segments)
     next_tick = [0.0]
@@ -47,7 +56,7 @@ def run_sim(scenario: str, out: str, seed: int = 0, noise: bool = True, vehicle_
             next_tick[0] += 5.0
 
     try:
-        recs = lockstep.run(plan, cp, sc, on_record=on_record)
+        recs = lockstep.run(plan, cp, sc, on_record=on_record, robust=robust)
     finally:
         log.close()
     return recs

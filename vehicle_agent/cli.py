@@ -31,6 +31,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="vehicle profile: sim (tau_max 0.8 N m), hardware (1.2 N m) or a profile file (hil fit --out)")
     ap.add_argument("--control-hz", type=int, default=200, help="control rate [Hz] (default 200)")
     ap.add_argument("--estimator", choices=["ukf", "none"], default="ukf", help="sideslip estimator (default ukf)")
+    ap.add_argument("--controller", choices=["robust", "paper"], default="robust",
+                    help="drift hold law: robust (default; falls back to paper without a usable estimate) or paper "
+                    "(the paper's open-beta law)")
     ap.add_argument("--time-scale", type=float, default=1.0,
                     help="run the clock slower than real time (e.g. 0.1 under emulation); 1.0 on the car")
     ap.add_argument("--duration", type=float, default=None, help="exit (axes idle) after this many seconds")
@@ -89,6 +92,7 @@ def main(argv: list[str] | None = None) -> int:
         link = TeeLink(link, box)
     try:
         agent = Agent(AgentConfig(vehicle_id=a.vehicle, control_hz=a.control_hz, params=p, estimator=a.estimator,
+                                  controller=a.controller,
                                   controller_file=a.controller_params, safety_file=a.safety_limits),
                       CanIO(bus, driver, tap=box.frame if box else None), link, clock)
     except (ValueError, OSError) as e:
