@@ -311,6 +311,15 @@ class _Point:
         return X
 
 
+def infeasibility(u: float, beta: float, r: float, p: VehicleParams = SIM) -> str | None:
+    """Why no torques can hold (u, beta, r), from the tyres' force intervals alone; None if they may.
+
+    A necessary condition only (microseconds, no solver): None does not prove that the drift exists."""
+    if r < 0:
+        return infeasibility(u, -beta, -r, p)
+    return _Point(p, float(u), float(beta), float(r)).infeasibility()
+
+
 def _slsqp(pt: _Point, x0) -> tuple[np.ndarray, float, float]:
     """One SLSQP run from x0 with the analytic Jacobian; returns (tau, cost, max |g|)."""
     # Imported here, not at module level: scipy.optimize is ~1.3 s of import on a PC

@@ -29,6 +29,45 @@ def _solve(u: float, beta: float, r: float, p: VehicleParams):
         return None
 
 
+GRIP_GRID = tuple(round(0.6 + 0.025 * i, 3) for i in range(17))   # 0.60 .. 1.00
+
+
+def edge_r(u: float, beta: float, r: float, p: VehicleParams) -> float:
+    """Largest |r'| <= |r| (same sign) that passes the force-interval check on car p, R_MIN if none does.
+
+    The check is necessary, not sufficient, so this is an upper bound of the feasible |r|; on the
+    reference car it lies within ~0.02 rad/s of the solver's edge (bench/bench_mismatch.py cells)."""
+    sign, a = (1.0 if r > 0 else -1.0), abs(r)
+    if equilibrium.infeasibility(u, beta, a * sign, p) is None:
+        return r
+    lo, hi = R_MIN, a
+    if equilibrium.infeasibility(u, beta, lo * sign, p) is not None:
+        return sign * R_MIN
+    while hi - lo > R_TOL / 5:
+        mid = 0.5 * (lo + hi)
+        if equilibrium.infeasibility(u, beta, mid * sign, p) is None:
+            lo = mid
+        else:
+            hi = mid
+    return sign * lo
+
+
+def grip_table(u: float, beta: float, r: float, p: VehicleParams) -> tuple[tuple[float, float], ...]:
+    """((k, edge |r| on the car with mu*k and C_alpha*k), ...) over GRIP_GRID: what the UKF's grip scale
+    k says about which yaw rates this drift can have (built with the plan, looked up in flight)."""
+    return tuple((k, abs(edge_r(u, beta, r, p.with_(mu=p.mu * k, C_alpha=p.C_alpha * k)))) for k in GRIP_GRID)
+
+
+def edge_at(table: tuple[tuple[float, float], ...], k: float) -> float:
+    """Linear interpolation of a grip_table at grip k (clamped to the grid)."""
+    if k <= table[0][0]:
+        return table[0][1]
+    for (k0, r0), (k1, r1) in zip(table, table[1:]):
+        if k <= k1:
+            return r0 + (r1 - r0) * (k - k0) / (k1 - k0)
+    return table[-1][1]
+
+
 def nearest_drift(u: float, beta: float, r: float, p: VehicleParams, r_max: float = 6.0) -> equilibrium.Equilibrium:
     """The equilibrium (u, beta, r') with the smallest |r' - r| (same turn direction).
 

@@ -238,7 +238,7 @@ class Agent:
                 e = self.est_out
                 mr = ctl.Measurement(u_c, r_c, e.beta if e else math.nan, e.beta_std if e else math.nan)
                 self.rs, tau_req = robust_hold.step(self.rp, self.cp, self.designs[self.plan.name], self.rs, mr,
-                                                    self.step_dt)
+                                                    self.step_dt, e.grip if e else math.nan)
                 self.cs = self.rs.inner
                 self._ctl_events.extend(self.rs.events)
             else:

@@ -45,6 +45,7 @@ import numpy as np
 
 from . import controller as ctl
 from .equilibrium import mirror_tau
+from .feasible import edge_at, grip_table
 from .model import body_accel
 from .params import VehicleParams
 
@@ -72,16 +73,20 @@ class RobustParams:
     settle_s: float = 0.8        # or this long into the hold with beta settled, with a ramped beta reference
     settle_rate_deg_s: float = 8.0  # "beta settled": |d beta_est / dt| below this
     rate_tau_s: float = 0.05     # filter time constant of that derivative
-    min_s: float = 0.0           # never before this long into the hold
+    min_s: float = 0.12          # never before this long into the hold (after the grip check)
     ramp_deg_s: float = 10.0     # beta reference ramp after a late handover
     z_max_deg: float = 20.0      # |z_beta| bound [deg s]; z_u, z_r scale with s_zu, s_zr
     # degrading
     beta_std_max_deg: float = 4.0
+    abort_beta_deg: float = 15.0  # LQ law losing the drift (|beta - beta_ref| or |r - r_ref| above these):
+    abort_r: float = 1.5          # back to the paper's law for the rest of the hold
     # feasibility
     sat_s: float = 0.6           # a torque at its bound this long with the error there -> infeasible
     sat_err_deg: float = 1.0     # "the error is there": |e_beta| above this (or |e_r| above 0.05)
     governor_rate: float = 0.3   # rad/s per s: how fast |r_ref| moves while infeasible
     r_min: float = 1.0           # rad/s: the governor never asks for less
+    grip_check_s: float = 0.10   # this long into the capture, ask the grip table with the UKF's grip k ...
+    grip_margin: float = 0.03    # ... and move r only if the drift is infeasible even at grip k + this
     # learning across holds
     learn: bool = True
 
@@ -96,6 +101,7 @@ class HoldDesign:
     tau_star: Vec4
     K: tuple[tuple[float, ...], ...]
     decay: float  # slowest closed-loop decay rate of the design model [1/s]
+    grip: tuple[tuple[float, float], ...] = ()  # feasible.grip_table: (grip k, largest feasible |r|)
 
     def mirrored(self, K) -> "HoldDesign":
         return replace(self, beta=-self.beta, r=-self.r, tau_star=mirror_tau(self.tau_star), K=K)
@@ -163,7 +169,8 @@ def design_plan(plan: ctl.Plan, p: VehicleParams, rp: RobustParams, dt: float) -
                 and abs(seg.r + first.r) < 1e-12:
             out.append(first.mirrored(_mirror_gain(first.K)))
             continue
-        d = design(p, seg.u, seg.beta, seg.r, seg.tau_star, rp, dt)
+        d = replace(design(p, seg.u, seg.beta, seg.r, seg.tau_star, rp, dt),
+                    grip=grip_table(seg.u, seg.beta, seg.r, p))
         first = first or d
         out.append(d)
     return tuple(out)
@@ -198,6 +205,7 @@ class RobustState:
     beta_rate: float = 0.0            # rad/s
     sat_t: float = 0.0
     infeasible: bool = False
+    grip_checked: bool = False
     events: tuple[tuple[str, str], ...] = ()  # (level, text) raised by this step
     warned_fallback: bool = False
 
@@ -306,9 +314,23 @@ def _learn(rp: RobustParams, s: RobustState, k_done: int, e) -> RobustState:
     return replace(s, plan=plan)
 
 
+def _grip_check(rp: RobustParams, d: HoldDesign, s: RobustState, seg: ctl.Segment, grip: float) -> RobustState:
+    """Early in the capture: does the drift exist at the estimated grip? If not even at k + margin, fly the
+    edge at k (same u and beta, smallest |r| change by the table; the governor refines it later)."""
+    s = replace(s, grip_checked=True)
+    if not (math.isfinite(grip) and d.grip):
+        return s
+    if edge_at(d.grip, grip + rp.grip_margin) >= abs(seg.r) - 1e-3:
+        return s
+    r_new = math.copysign(max(rp.r_min, edge_at(d.grip, grip)), seg.r)
+    ev = ("warn", f"commanded drift {_fmt(seg.u, seg.beta, seg.r)} is not feasible at the estimated grip "
+                  f"{grip:.2f}: flying the nearest feasible drift, r {r_new:.2f} rad/s (same u and beta)")
+    return replace(s, plan=_with_segment(s.plan, s.inner.seg, r=r_new), infeasible=True, events=s.events + (ev,))
+
+
 def step(rp: RobustParams, cp: ctl.ControllerParams, designs: Sequence[Optional[HoldDesign]], s: RobustState,
-         m: ctl.Measurement, dt: float) -> tuple[RobustState, Vec4]:
-    """One control period of the robust controller: (new state, tau_cmd)."""
+         m: ctl.Measurement, dt: float, grip: float = math.nan) -> tuple[RobustState, Vec4]:
+    """One control period of the robust controller: (new state, tau_cmd). grip: the UKF's grip scale k."""
     s = replace(s, events=())
     plan = s.plan
     if s.mode != "lq":
@@ -317,7 +339,7 @@ def step(rp: RobustParams, cp: ctl.ControllerParams, designs: Sequence[Optional[
         s = replace(s, inner=inner)
         if inner.seg != k0:  # a new segment: the capture starts again
             s = replace(s, mode="paper", z=(0.0, 0.0, 0.0), sat_t=0.0, infeasible=False, beta_prev=math.nan,
-                        beta_rate=0.0)
+                        beta_rate=0.0, grip_checked=False)
         if inner.done or plan.segments[inner.seg].kind != "hold" or designs[inner.seg] is None:
             return s, tau
         seg = plan.segments[inner.seg]
@@ -336,6 +358,9 @@ def step(rp: RobustParams, cp: ctl.ControllerParams, designs: Sequence[Optional[
             rate += a * (_wrap(m.beta - s.beta_prev) / dt - rate)
         s = replace(s, beta_prev=m.beta, beta_rate=rate)
         t = inner.t_seg
+        if not s.grip_checked and t >= rp.grip_check_s and not s.infeasible:
+            s = _grip_check(rp, designs[inner.seg], s, seg, grip)
+            seg = s.plan.segments[inner.seg]
         near = (abs(_wrap(m.beta - seg.beta)) < math.radians(rp.near_deg) and abs(m.r - seg.r) < rp.near_r
                 and abs(m.u - seg.u) < rp.near_u)
         settled = t >= rp.settle_s and abs(rate) < math.radians(rp.settle_rate_deg_s)
@@ -350,18 +375,21 @@ def step(rp: RobustParams, cp: ctl.ControllerParams, designs: Sequence[Optional[
         e_last = (m.u - plan.segments[k0].u, _wrap(m.beta - plan.segments[k0].beta), m.r - plan.segments[k0].r)
         s = _learn(rp, replace(s, inner=inner), k0, e_last) if rp.learn else replace(s, inner=inner)
         s = replace(s, mode="paper", z=(0.0, 0.0, 0.0), sat_t=0.0, infeasible=False, beta_prev=math.nan,
-                    beta_rate=0.0)
+                    beta_rate=0.0, grip_checked=False)
         # the next segment's first period runs the paper's law (pulse / stop) from the current command
         inner, tau = ctl.step(cp, s.plan, inner, m, dt)
         return replace(s, inner=inner), tau
-    if not _estimate_ok(rp, m):
+    seg = plan.segments[inner.seg]
+    lost = math.isfinite(m.beta) and (abs(_wrap(m.beta - s.beta_ref)) > math.radians(rp.abort_beta_deg)
+                                      or abs(m.r - seg.r) > rp.abort_r)
+    if lost or not _estimate_ok(rp, m):
         why = ("the estimate is gone" if not math.isfinite(m.beta) else
-               f"beta_std {math.degrees(m.beta_std):.1f} deg > {rp.beta_std_max_deg} deg")
+               f"the LQ law is losing the drift (beta {math.degrees(m.beta):.1f} deg, r {m.r:.2f} rad/s)" if lost
+               else f"beta_std {math.degrees(m.beta_std):.1f} deg > {rp.beta_std_max_deg} deg")
         s = replace(s, inner=inner, mode="fallback", events=s.events + (
             ("warn", f"robust hold falls back to the paper's open-beta law: {why}"),))
         inner2, tau = ctl.step(cp, s.plan, replace(inner, z_u=0.0, z_r=0.0), m, dt)
         return replace(s, inner=inner2), tau
-    seg = plan.segments[inner.seg]
     d = designs[inner.seg]
     raw, z, b_ref, e = _lq_raw(rp, cp, d, seg, replace(s, inner=inner), m, dt)
     tau = ctl.limit(cp, inner.tau_c, raw, dt)
