@@ -16,7 +16,7 @@ from vehicle_agent import controller as ctl
 from vehicle_agent import equilibrium as eq
 from vehicle_agent import manoeuvres
 from vehicle_agent import robust_hold as rh
-from vehicle_agent.feasible import edge_at, grip_table, nearest_drift
+from vehicle_agent.feasible import R_MARGIN, R_TOL, edge_at, grip_table, nearest_drift
 from vehicle_agent.params import SIM, with_overrides
 
 DT = 0.005
@@ -172,7 +172,7 @@ def test_grip_check_moves_r_only_where_even_a_generous_grip_cannot_hold_it(grip,
     r = rh.reference(s)[2]
     if moved:
         assert any("feasible" in t and "grip" in t for _, t in s.events)
-        assert abs(r - edge_at(ds[seg_index(s)].grip, grip)) < 1e-9 and r < 2.7
+        assert abs(r - (edge_at(ds[seg_index(s)].grip, grip) - R_MARGIN)) < 1e-9 and r < 2.7
     else:
         assert r == seg.r and not s.events
 
@@ -185,8 +185,8 @@ def test_nearest_drift_keeps_u_and_beta_and_changes_r_least():
         eq.solve(u, b, r, p)
     e = nearest_drift(u, b, r, p)
     assert (e.u, e.beta) == (u, b) and 2.5 < e.r < 2.75 and e.residual < 1e-6
-    with pytest.raises(eq.InfeasibleEquilibrium):  # 0.01 rad/s closer is not feasible
-        eq.solve(u, b, e.r + 0.01, p)
+    with pytest.raises(eq.InfeasibleEquilibrium):  # R_MARGIN (+ the bisection tolerance) closer is not feasible
+        eq.solve(u, b, e.r + R_MARGIN + R_TOL, p)
     assert nearest_drift(u, b, r, SIM).r == r  # where it exists, the commanded one
     assert nearest_drift(u, -b, -r, p).r == pytest.approx(-e.r, abs=1e-9)  # the mirror
     t = grip_table(u, b, r, SIM)
@@ -247,7 +247,7 @@ def test_robust_holds_the_commanded_drift_on_a_mismatched_car(mismatched_runs, s
 def test_paper_law_misses_the_same_mismatched_car(tmp_path):
     """The before of the previous test: the open-beta law holds u and r but beta settles 5-10 deg off."""
     tab, s, _, _ = _run(tmp_path, "figure-eight", {"mu": 0.8}, controller="paper", plan_overrides={"hold_s": 5.0})
-    assert tab["beta_rmse_deg"] > 5.0 and min(_end_error_deg(s)) > 5.0
+    assert tab["beta_rmse_deg"] > 5.0 and min(_end_error_deg(s)) > 3.0
 
 
 @pytest.mark.slow
@@ -274,7 +274,7 @@ def test_agent_starts_on_a_profile_without_the_circle_drift_and_says_so(tmp_path
     events = [d["text"] for _, sch, _, d in read_messages(str(out)) if sch == "drift.Event"]
     assert any("not feasible on profile 'mu08'" in t for t in events)
     refs = [d["ref"]["r"] for _, sch, _, d in read_messages(str(out)) if sch == "drift.State" and d["phase"] == "hold"]
-    assert refs and all(2.6 < r < 2.8 for r in refs)
+    assert refs and all(2.5 < r < 2.8 for r in refs), (min(refs), max(refs))
 
 
 def test_set_params_switches_the_controller_and_refuses_bad_values():

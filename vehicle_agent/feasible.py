@@ -1,7 +1,9 @@
 """The nearest drift that exists on a car, when the commanded one does not (issue 12).
 
 Rule (documented in README/controller_params.toml): keep u and beta, change
-the yaw rate as little as possible. Why this one: u and beta are what the
+the yaw rate as little as possible, plus R_MARGIN of headroom (at the very
+edge some torque or tyre sits at its limit, so a regulator has nothing
+left to correct with). Why this one: u and beta are what the
 manoeuvre is about (speed and attitude of the drift), and |r| is what the
 friction budget pays for (the tyres must carry m u r laterally), so a car
 with less grip than the profile first loses the top of |r|.
@@ -20,6 +22,7 @@ from .params import VehicleParams
 R_STEP = 0.05     # rad/s: scan step of |r| away from the commanded value
 R_TOL = 0.005     # rad/s: bisection tolerance on the feasibility edge
 R_MIN = 0.5       # rad/s: below this there is no drift worth the name
+R_MARGIN = 0.05   # rad/s: headroom kept from the feasibility edge
 
 
 def _solve(u: float, beta: float, r: float, p: VehicleParams):
@@ -69,11 +72,11 @@ def edge_at(table: tuple[tuple[float, float], ...], k: float) -> float:
 
 
 def nearest_drift(u: float, beta: float, r: float, p: VehicleParams, r_max: float = 6.0) -> equilibrium.Equilibrium:
-    """The equilibrium (u, beta, r') with the smallest |r' - r| (same turn direction).
+    """The equilibrium (u, beta, r') with the smallest |r' - r| (same turn direction), R_MARGIN inside the edge.
 
     Scans |r'| outwards from |r| in both directions by R_STEP, then bisects
-    the feasibility edge to R_TOL, so the answer lies within R_TOL of the
-    true nearest drift. Raises InfeasibleEquilibrium when none exists with
+    the feasibility edge to R_TOL and steps R_MARGIN further in (if that is
+    still feasible). Raises InfeasibleEquilibrium when none exists with
     R_MIN <= |r'| <= r_max.
     """
     e = _solve(u, beta, r, p)
@@ -97,7 +100,9 @@ def nearest_drift(u: float, beta: float, r: float, p: VehicleParams, r_max: floa
                     bad = mid
                 else:
                     good, e = mid, em
-            return e
+            inner = good + (R_MARGIN if cand > a else -R_MARGIN)
+            em = _solve(u, beta, sign * inner, p) if R_MIN <= inner <= r_max else None
+            return em or e
         k += 1
     raise equilibrium.InfeasibleEquilibrium(
         f"no drift with u={u} m/s, beta={math.degrees(beta):.1f} deg and {R_MIN} <= |r| <= {r_max} rad/s on this car")

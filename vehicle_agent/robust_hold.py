@@ -45,7 +45,7 @@ import numpy as np
 
 from . import controller as ctl
 from .equilibrium import mirror_tau
-from .feasible import edge_at, grip_table
+from .feasible import R_MARGIN, edge_at, grip_table
 from .model import body_accel
 from .params import VehicleParams
 
@@ -322,7 +322,7 @@ def _grip_check(rp: RobustParams, d: HoldDesign, s: RobustState, seg: ctl.Segmen
         return s
     if edge_at(d.grip, grip + rp.grip_margin) >= abs(seg.r) - 1e-3:
         return s
-    r_new = math.copysign(max(rp.r_min, edge_at(d.grip, grip)), seg.r)
+    r_new = math.copysign(max(rp.r_min, edge_at(d.grip, grip) - R_MARGIN), seg.r)
     ev = ("warn", f"commanded drift {_fmt(seg.u, seg.beta, seg.r)} is not feasible at the estimated grip "
                   f"{grip:.2f}: flying the nearest feasible drift, r {r_new:.2f} rad/s (same u and beta)")
     return replace(s, plan=_with_segment(s.plan, s.inner.seg, r=r_new), infeasible=True, events=s.events + (ev,))
