@@ -83,6 +83,7 @@ def run_cell(scenario: str, over: dict, lat_ms: float, controller: str) -> dict:
         _, tab = report(out)
         row.update(met=not metrics.meets_paper(tab, scenario), beta_rmse_deg=tab["beta_rmse_deg"],
                    yaw_rate_rmse=tab["yaw_rate_rmse"], u_rmse=tab["u_rmse"], torque_max=max(tab["torque_max"]),
+                   ukf_hold_rmse_deg=tab.get("beta_est_hold_rmse_deg", math.nan),
                    why=metrics.meets_paper(tab, scenario))
     except ValueError as e:
         row.update(met=False, beta_rmse_deg=math.nan, why=[str(e)])

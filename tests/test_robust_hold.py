@@ -91,17 +91,21 @@ def test_no_handover_far_from_the_reference_while_beta_still_moves():
     ds = rh.design_plan(plan, SIM, RP, DT)
     s, seg = _at_hold(plan)
     s = replace(s, grip_checked=True)
+    far = s
+    for _ in range(int(2.0 / DT)):  # settled, but 12 deg off: another drift, not a capture to hand over
+        far, _ = rh.step(RP, CP, ds, far, _meas(seg, db_deg=12.0), DT)
+        assert far.mode == "paper"
     n = int(1.5 / DT)
-    for k in range(n):  # beta drifts at 12 deg/s, 10+ deg away: never "near", never "settled"
-        s, _ = rh.step(RP, CP, ds, s, _meas(seg, db_deg=10.0 + 12.0 * k * DT), DT)
+    for k in range(n):  # beta moving at 12 deg/s: never "near" (> 3 deg off), never "settled"
+        s, _ = rh.step(RP, CP, ds, s, _meas(seg, db_deg=22.0 - 12.0 * k * DT), DT)
         assert s.mode == "paper"
-    for k in range(int(0.3 / DT)):  # settled (beta constant) after settle_s: hand over, with a ramp
-        s, _ = rh.step(RP, CP, ds, s, _meas(seg, db_deg=10.0 + 12.0 * n * DT), DT)
+    for k in range(int(0.3 / DT)):  # settled 4 deg off after settle_s: hand over, with a ramp
+        s, _ = rh.step(RP, CP, ds, s, _meas(seg, db_deg=4.0), DT)
         if s.mode == "lq":
             break
     assert s.mode == "lq"
     b0 = s.beta_ref
-    s, _ = rh.step(RP, CP, ds, s, _meas(seg, db_deg=10.0 + 12.0 * n * DT), DT)
+    s, _ = rh.step(RP, CP, ds, s, _meas(seg, db_deg=4.0), DT)
     assert abs(abs(s.beta_ref - b0) - math.radians(RP.ramp_deg_s) * DT) < 1e-12  # ramping towards beta*
 
 

@@ -71,7 +71,8 @@ class RobustParams:
     near_r: float = 0.3          # ... and |r - r*| [rad/s] ...
     near_u: float = 0.2          # ... and |u - u*| [m/s] below these,
     settle_s: float = 0.8        # or this long into the hold with beta settled, with a ramped beta reference
-    settle_rate_deg_s: float = 8.0  # "beta settled": |d beta_est / dt| below this
+    settle_rate_deg_s: float = 8.0  # "beta settled": |d beta_est / dt| below this, u and r near, and
+    settle_max_deg: float = 10.0    # |e_beta| below this (a drift settled further off is another attractor)
     rate_tau_s: float = 0.05     # filter time constant of that derivative
     min_s: float = 0.12          # never before this long into the hold (after the grip check)
     ramp_deg_s: float = 10.0     # beta reference ramp after a late handover
@@ -79,7 +80,9 @@ class RobustParams:
     # degrading
     beta_std_max_deg: float = 4.0
     abort_beta_deg: float = 15.0  # LQ law losing the drift (|beta - beta_ref| or |r - r_ref| above these):
-    abort_r: float = 1.5          # back to the paper's law for the rest of the hold
+    abort_r: float = 1.5          # back to the paper's law, which captures again ...
+    max_aborts: int = 2           # ... and is handed over again once settled, at most this often per hold,
+    retry_s: float = 1.0          # and no sooner than this after letting go
     # feasibility
     sat_s: float = 0.6           # a torque at its bound this long with the error there -> infeasible
     sat_err_deg: float = 1.0     # "the error is there": |e_beta| above this (or |e_r| above 0.05)
@@ -206,6 +209,8 @@ class RobustState:
     sat_t: float = 0.0
     infeasible: bool = False
     grip_checked: bool = False
+    aborts: int = 0                   # times the LQ law let go in this hold
+    t_abort: float = -math.inf        # t_seg when it last did
     events: tuple[tuple[str, str], ...] = ()  # (level, text) raised by this step
     warned_fallback: bool = False
 
@@ -339,7 +344,7 @@ def step(rp: RobustParams, cp: ctl.ControllerParams, designs: Sequence[Optional[
         s = replace(s, inner=inner)
         if inner.seg != k0:  # a new segment: the capture starts again
             s = replace(s, mode="paper", z=(0.0, 0.0, 0.0), sat_t=0.0, infeasible=False, beta_prev=math.nan,
-                        beta_rate=0.0, grip_checked=False)
+                        beta_rate=0.0, grip_checked=False, aborts=0, t_abort=-math.inf)
         if inner.done or plan.segments[inner.seg].kind != "hold" or designs[inner.seg] is None:
             return s, tau
         seg = plan.segments[inner.seg]
@@ -363,7 +368,12 @@ def step(rp: RobustParams, cp: ctl.ControllerParams, designs: Sequence[Optional[
             seg = s.plan.segments[inner.seg]
         near = (abs(_wrap(m.beta - seg.beta)) < math.radians(rp.near_deg) and abs(m.r - seg.r) < rp.near_r
                 and abs(m.u - seg.u) < rp.near_u)
-        settled = t >= rp.settle_s and abs(rate) < math.radians(rp.settle_rate_deg_s)
+        settled = (t >= rp.settle_s and abs(rate) < math.radians(rp.settle_rate_deg_s)
+                   and abs(_wrap(m.beta - seg.beta)) < math.radians(rp.settle_max_deg)
+                   and abs(m.r - seg.r) < rp.near_r and abs(m.u - seg.u) < rp.near_u)
+        if s.aborts:  # after letting go: only from a settled capture, and not at once
+            near = False
+            settled = settled and s.aborts < rp.max_aborts and t - s.t_abort >= rp.retry_s
         if t >= rp.min_s and (near or settled):
             s = _handover(rp, designs[inner.seg], s, m, seg)
         return s, tau
@@ -375,7 +385,7 @@ def step(rp: RobustParams, cp: ctl.ControllerParams, designs: Sequence[Optional[
         e_last = (m.u - plan.segments[k0].u, _wrap(m.beta - plan.segments[k0].beta), m.r - plan.segments[k0].r)
         s = _learn(rp, replace(s, inner=inner), k0, e_last) if rp.learn else replace(s, inner=inner)
         s = replace(s, mode="paper", z=(0.0, 0.0, 0.0), sat_t=0.0, infeasible=False, beta_prev=math.nan,
-                    beta_rate=0.0, grip_checked=False)
+                    beta_rate=0.0, grip_checked=False, aborts=0, t_abort=-math.inf)
         # the next segment's first period runs the paper's law (pulse / stop) from the current command
         inner, tau = ctl.step(cp, s.plan, inner, m, dt)
         return replace(s, inner=inner), tau
@@ -386,8 +396,10 @@ def step(rp: RobustParams, cp: ctl.ControllerParams, designs: Sequence[Optional[
         why = ("the estimate is gone" if not math.isfinite(m.beta) else
                f"the LQ law is losing the drift (beta {math.degrees(m.beta):.1f} deg, r {m.r:.2f} rad/s)" if lost
                else f"beta_std {math.degrees(m.beta_std):.1f} deg > {rp.beta_std_max_deg} deg")
-        s = replace(s, inner=inner, mode="fallback", events=s.events + (
+        s = replace(s, inner=inner, mode="paper" if lost else "fallback", events=s.events + (
             ("warn", f"robust hold falls back to the paper's open-beta law: {why}"),))
+        if lost:
+            s = replace(s, aborts=s.aborts + 1, t_abort=inner.t_seg, beta_prev=math.nan, beta_rate=0.0)
         inner2, tau = ctl.step(cp, s.plan, replace(inner, z_u=0.0, z_r=0.0), m, dt)
         return replace(s, inner=inner2), tau
     d = designs[inner.seg]
