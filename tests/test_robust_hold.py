@@ -153,12 +153,17 @@ def test_saturation_with_the_error_there_moves_the_reference_and_says_feasible()
     s, _ = rh.step(RP, CP, ds, s, _meas(seg, db_deg=1.0), DT)
     assert s.mode == "lq"
     texts = []
-    for _ in range(int(2.0 / DT)):  # a car that never follows: the law saturates, the error stays
+    for _ in range(int(3.0 / DT)):  # a car that never follows: the law saturates, the error stays
         s, _ = rh.step(RP, CP, ds, s, _meas(s.plan.segments[seg_index(s)], db_deg=-3.0, dr=-0.2), DT)
         texts += [t for _, t in s.events]
     r_flown = rh.reference(s)[2]
     assert sum("not feasible" in t for t in texts) == 1
-    assert 1.0 <= r_flown < seg.r - 0.2  # same sign, smaller |r|
+    # same sign, smaller |r|: one governor_step per sat_s of saturation with the error there
+    steps = round((seg.r - r_flown) / RP.governor_step)
+    assert steps >= 3 and abs(seg.r - steps * RP.governor_step - r_flown) < 1e-9
+    for _ in range(int(6.0 / DT)):  # and never more than governor_max_drop
+        s, _ = rh.step(RP, CP, ds, s, _meas(s.plan.segments[seg_index(s)], db_deg=-3.0, dr=-0.2), DT)
+    assert rh.reference(s)[2] == pytest.approx(seg.r - RP.governor_max_drop)
     assert rh.reference(s)[:2] == (seg.u, seg.beta)  # same u and beta
 
 

@@ -86,8 +86,9 @@ class RobustParams:
     # feasibility
     sat_s: float = 0.6           # a torque at its bound this long with the error there -> infeasible
     sat_err_deg: float = 1.0     # "the error is there": |e_beta| above this (or |e_r| above 0.05)
-    governor_rate: float = 0.3   # rad/s per s: how fast |r_ref| moves while infeasible
-    r_min: float = 1.0           # rad/s: the governor never asks for less
+    governor_step: float = 0.05  # rad/s: |r_ref| moves down by this, then waits sat_s for the car to settle
+    governor_max_drop: float = 0.6  # rad/s: and never further than this below the |r| it first moved from
+    r_min: float = 1.0           # rad/s: nor below this
     grip_check_s: float = 0.10   # this long into the capture, ask the grip table with the UKF's grip k ...
     grip_margin: float = 0.03    # ... and move r only if the drift is infeasible even at grip k + this
     # learning across holds
@@ -209,6 +210,7 @@ class RobustState:
     sat_t: float = 0.0
     infeasible: bool = False
     grip_checked: bool = False
+    r_floor: float = math.nan         # lowest |r| the governor may fly in this hold
     aborts: int = 0                   # times the LQ law let go in this hold
     t_abort: float = -math.inf        # t_seg when it last did
     events: tuple[tuple[str, str], ...] = ()  # (level, text) raised by this step
@@ -275,7 +277,9 @@ def _governor(rp: RobustParams, cp: ctl.ControllerParams, s: RobustState, seg: c
     if sat_t < rp.sat_s:
         return s
     sign = 1.0 if seg.r > 0 else -1.0
-    r_new = sign * max(rp.r_min, abs(seg.r) - rp.governor_rate * dt)
+    floor = s.r_floor if math.isfinite(s.r_floor) else max(rp.r_min, abs(seg.r) - rp.governor_max_drop)
+    r_new = sign * max(floor, abs(seg.r) - rp.governor_step)
+    s = replace(s, sat_t=0.0, r_floor=floor)  # one step, then the car gets sat_s to show whether it holds
     if r_new == seg.r:
         return s
     events = s.events
@@ -344,7 +348,7 @@ def step(rp: RobustParams, cp: ctl.ControllerParams, designs: Sequence[Optional[
         s = replace(s, inner=inner)
         if inner.seg != k0:  # a new segment: the capture starts again
             s = replace(s, mode="paper", z=(0.0, 0.0, 0.0), sat_t=0.0, infeasible=False, beta_prev=math.nan,
-                        beta_rate=0.0, grip_checked=False, aborts=0, t_abort=-math.inf)
+                        beta_rate=0.0, grip_checked=False, aborts=0, t_abort=-math.inf, r_floor=math.nan)
         if inner.done or plan.segments[inner.seg].kind != "hold" or designs[inner.seg] is None:
             return s, tau
         seg = plan.segments[inner.seg]
@@ -385,7 +389,7 @@ def step(rp: RobustParams, cp: ctl.ControllerParams, designs: Sequence[Optional[
         e_last = (m.u - plan.segments[k0].u, _wrap(m.beta - plan.segments[k0].beta), m.r - plan.segments[k0].r)
         s = _learn(rp, replace(s, inner=inner), k0, e_last) if rp.learn else replace(s, inner=inner)
         s = replace(s, mode="paper", z=(0.0, 0.0, 0.0), sat_t=0.0, infeasible=False, beta_prev=math.nan,
-                    beta_rate=0.0, grip_checked=False, aborts=0, t_abort=-math.inf)
+                    beta_rate=0.0, grip_checked=False, aborts=0, t_abort=-math.inf, r_floor=math.nan)
         # the next segment's first period runs the paper's law (pulse / stop) from the current command
         inner, tau = ctl.step(cp, s.plan, inner, m, dt)
         return replace(s, inner=inner), tau
