@@ -27,9 +27,10 @@ def _run(tmp_path, scenario="circle", seed=1, name="run.mcap", **kw):
 @pytest.mark.slow
 @pytest.mark.parametrize("scenario", ["circle", "figure-eight"])
 @pytest.mark.parametrize("seed", [0, 1])
-def test_run_over_can_meets_paper(tmp_path, scenario, seed):
-    """The whole agent (UKF included, as shipped) over CAN meets the paper's table."""
-    out = _run(tmp_path, scenario, seed)
+@pytest.mark.parametrize("controller", ["robust", "paper"])
+def test_run_over_can_meets_paper(tmp_path, scenario, seed, controller):
+    """The whole agent (UKF included, as shipped) over CAN meets the paper's table, with either hold law."""
+    out = _run(tmp_path, scenario, seed, controller=controller)
     _, tab = report(str(out))
     assert metrics.meets_paper(tab, scenario) == []
     assert tab["beta_max_deg"] < 3.0

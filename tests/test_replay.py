@@ -305,7 +305,9 @@ def test_plant_side_faults_are_replayed_on_the_plant(tmp_path):
 def test_closed_loop_rerun_with_a_changed_gain_shows_the_table_deltas(tmp_path):
     """The run flown again from its metadata: identical up to the change, then the paper's table moves."""
     log = golden("circle")
-    opts = R.ReplayOptions(controller_overrides={"circle": {"gains": {"kp_r": 0.8}}})
+    # the robust hold's beta weight: the golden log flies the robust law, which takes the hold over from the
+    # paper's gains ~0.2 s in (a paper gain such as circle.gains.kp_r barely moves its table any more)
+    opts = R.ReplayOptions(controller_overrides={"robust": {"s_beta_deg": 2.0}})
     cl = R.closed_loop_rerun(log, opts, out=str(tmp_path / "rerun.mcap"))
     hold = min(s["t_ns"] for s in log.states if s["phase"] == "hold")
     # the truth sample after the first differing torque frame (the replay puts that in the hold) is the first to move

@@ -65,7 +65,7 @@ class RobustParams:
     s_zu: float = 0.01           # m, integral of the speed error
     s_zbeta_deg: float = 0.2     # deg s
     s_zr: float = 0.01           # rad
-    s_rate: float = 2.8          # N m/s, command rate
+    s_rate: float = 1.4          # N m/s, command rate
     # handover from the paper's hold
     near_deg: float = 3.0        # hand over once |beta_est - beta*| is below this ...
     near_r: float = 0.3          # ... and |r - r*| [rad/s] ...
