@@ -52,6 +52,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--control-hz", type=at.control_hz, default=200,
                     help="control rate [Hz], a divisor of 1000 (the HIL plant's rate) >= 10 (default 200)")
     ap.add_argument("--estimator", choices=["ukf", "none"], default="ukf", help="sideslip estimator (default ukf)")
+    ap.add_argument("--controller", choices=["robust", "paper"], default="robust",
+                    help="drift hold law: robust (default; falls back to paper without a usable estimate) or paper "
+                    "(the paper's open-beta law)")
     ap.add_argument("--time-scale", type=at.time_scale, default=1.0,
                     help="run the clock slower than real time, in (0, 1] (e.g. 0.1 under emulation); 1.0 on the car")
     ap.add_argument("--duration", type=at.positive_float, default=None,
@@ -129,6 +132,7 @@ def _main(argv: list[str]) -> int:
         link = TeeLink(link, box)
     try:
         agent = Agent(AgentConfig(vehicle_id=a.vehicle, control_hz=a.control_hz, params=p, estimator=a.estimator,
+                                  controller=a.controller,
                                   controller_file=a.controller_params, safety_file=a.safety_limits),
                       CanIO(bus, driver, tap=box.frame if box else None), link, clock)
     except (ValueError, OSError) as e:  # preflight() loaded the same files: only a file changed since gets here

@@ -110,6 +110,7 @@ def agent_replay(log: ReplayLog, opts: Optional[ReplayOptions] = None) -> AgentR
         clock = SimClock(min(0.0, times[0] / 1e9))  # the lockstep runner's clock starts at 0
         try:
             agent = Agent(AgentConfig(vehicle_id=log.vehicle_id, control_hz=hz, params=p, estimator=cfg["estimator"],
+                                      controller=cfg["controller"],
                                       plan_overrides=tuple(cfg["plan_overrides"].items()), controller_file=cfile,
                                       safety_file=opts.safety_file), io, link, clock)
         except (ParamsError, ValueError, TypeError, KeyError) as e:

@@ -89,6 +89,8 @@ def add_replay_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--estimator", choices=["ukf", "none"], default=None,
                    help="agent's estimator (default: the log's metadata, else ukf)")
     p.add_argument("--control-hz", type=at.control_hz, default=None, help="agent rate (default: metadata, else 200)")
+    p.add_argument("--controller", choices=["robust", "paper"], default=None,
+                   help="agent's drift hold law (default: the log's metadata; a log without it: paper)")
     p.add_argument("--plan-override", action="append", default=[], metavar="KEY=NUMBER",
                    help="manoeuvre table override the run used, e.g. hold_s=2 (default: metadata)")
     p.add_argument("--tol", action="append", default=[], metavar="KEY=NUMBER",
@@ -128,7 +130,8 @@ def _cmd_replay(a) -> int:
                        scenario=a.scenario)
     plan_over = _parse_kv(a.plan_override, "--plan-override") or None
     opts = ReplayOptions(controller_file=a.controller_file, controller_overrides=_parse_set(a.set) or None,
-                         estimator=a.estimator, control_hz=a.control_hz, plan_overrides=plan_over)
+                         estimator=a.estimator, control_hz=a.control_hz, plan_overrides=plan_over,
+                         controller=a.controller)
     tol = _parse_kv(a.tol, "--tol")
     ok = True
     summary: dict[str, Any] = {"log": a.log, "kind": log.kind, "truncated": log.truncation is not None}

@@ -29,6 +29,7 @@ class ReplayOptions:
     control_hz: Optional[int] = None
     plan_overrides: Optional[dict] = None
     safety_file: Optional[str] = None
+    controller: Optional[str] = None  # "robust" | "paper"
 
 
 def _meta_int(meta: dict, key: str, default: int) -> int:
@@ -128,6 +129,9 @@ def agent_config(log: ReplayLog, opts: ReplayOptions) -> tuple[dict, list[str]]:
     cfg = {
         "control_hz": pick("control_hz", opts.control_hz, 200, lambda s: int(float(s))),
         "estimator": pick("estimator", opts.estimator, "ukf", str),
+        # logs older than issue 12 have no "controller" key: they were flown with the paper's law; a CAN
+        # capture has no metadata at all and comes from the agent's default
+        "controller": pick("controller", opts.controller, "paper" if log.kind == "mcap" else "robust", str),
         "plan_overrides": opts.plan_overrides if opts.plan_overrides is not None else (
             _meta_literal(meta, "plan_overrides") or {}),
     }

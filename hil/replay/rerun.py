@@ -68,6 +68,7 @@ def run_config_from_log(log: ReplayLog, opts: Optional[ReplayOptions] = None):
                      control_hz=cfg["control_hz"], plant_hz=cc.plant_hz, imu=meta.get("imu", "default"),
                      imu_latency_s=float(meta.get("imu_latency_s", 0.0)), params=p,
                      plant_params=cc.params if cc.params != p else None, estimator=cfg["estimator"],
+                     controller=cfg["controller"],
                      heartbeat_hz=hb_hz, arm_at=first["arm"] / 1e9, start_at=first[scen] / 1e9,
                      faults=_parse_faults(meta), plan_overrides=dict(cfg["plan_overrides"]))
 
@@ -95,7 +96,8 @@ def closed_loop_rerun(log: ReplayLog, opts: Optional[ReplayOptions] = None, out:
         run = LockstepRun(rc, out=out)
         try:
             run.agent = Agent(AgentConfig(vehicle_id=rc.vehicle_id, control_hz=rc.control_hz, params=rc.params,
-                                          estimator=rc.estimator, plan_overrides=tuple(rc.plan_overrides.items()),
+                                          estimator=rc.estimator, controller=rc.controller,
+                                          plan_overrides=tuple(rc.plan_overrides.items()),
                                           controller_file=cfile, safety_file=opts.safety_file),
                               run.io, run.link, run.clock)
         except (ParamsError, ValueError, TypeError, KeyError) as e:
