@@ -3,12 +3,13 @@
 Usage: python bench/bench_sweep.py [--runs 6] [--repeats 5] [--hold 1.5] [--runner run|sim]
 
 One local Ray with 2 CPUs (hil.sweep.runner.connect, the code path of `hil sweep`), both workers warmed
-(they have imported the project and flown one run). Then, per repeat, three batches of the same N runs
-back to back, so all three see the same machine load:
+(they have imported the project and flown one run). Then, per repeat, four batches of the same N runs
+back to back, so all four see the same machine load:
   in-process  hil.sweep.worker.execute called N times in one plain process (no Ray in it);
   ray-1       N Ray tasks, one in flight at a time (one worker busy; includes the driver's round trip
               between tasks, so it is the pessimistic 1-worker figure);
-  ray-2       N Ray tasks, 4 in flight (both workers busy).
+  ray-2       N Ray tasks, 4 in flight (both workers busy);
+  plain-2     the control: the N runs on 2 plain processes (multiprocessing.Pool(2), no Ray).
 Reported: medians over the repeats of the per-repeat ratios -- throughput ray-2 / ray-1 (goal >= 1.6x
 on 2 cores) and the overhead ray-1 / in-process - 1 (goal <= 10 %) -- the seconds per run, and the cold
 start (Ray up and both workers' first task). Wall time on a shared machine measures the other users as
@@ -16,9 +17,9 @@ much as us, so CPU time is reported too, which load hardly changes: per run insi
 (time.process_time in the worker vs in this process), and of every process of the campaign (this
 process and all its descendants: the driver, Ray's daemons and workers, from /proc). From those, Ray's
 CPU overhead per run, and the 2-worker ceiling on two idle cores: 2 x task CPU / all CPU per run with
-two workers busy. As a control, each repeat also times a fixed pure-Python loop, 1 process alone
-against 2 at once: what the machine itself gives for a second process at that moment. The load
-average is printed alongside.
+two workers busy. As a control, each repeat also runs the same batch on 2 plain processes
+(multiprocessing, no Ray): what the machine gives a second process running this workload at that
+moment, against which ray-2 / ray-1 is to be read. The load average is printed alongside.
 """
 from __future__ import annotations
 
@@ -76,22 +77,15 @@ def _batch(batch: list[dict]) -> tuple[float, float]:
     return (time.perf_counter() - t0) / len(batch), (time.process_time() - c0) / len(batch)
 
 
-def _spin(n: int = 4_000_000) -> float:
-    """The machine's own scaling control: a fixed pure-Python loop (no I/O, no Ray)."""
-    x = 0
-    for i in range(n):
-        x += i * i
-    return float(x % 7)
+def _one(spec: dict) -> None:
+    worker.execute(spec, keep="none")
 
 
-def machine_scaling(pool2) -> float:
-    """Throughput of 2 copies of _spin at once over 1 copy alone (2.0 on two idle cores)."""
+def plain_two(pool2, batch: list[dict]) -> float:
+    """The control: the same runs on 2 plain processes (multiprocessing, no Ray), wall seconds per run."""
     t0 = time.perf_counter()
-    pool2.apply(_spin)
-    one = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    pool2.map(_spin, [4_000_000, 4_000_000], chunksize=1)
-    return 2 * one / (time.perf_counter() - t0)
+    pool2.map(_one, batch, chunksize=1)
+    return (time.perf_counter() - t0) / len(batch)
 
 
 def in_process(pool, batch: list[dict]) -> tuple[float, float, float]:
@@ -130,6 +124,7 @@ def main(argv=None) -> int:
     warm = specs(4, a.hold, a.runner, offset=a.runs)
     pool = multiprocessing.get_context("spawn").Pool(1)
     pool2 = multiprocessing.get_context("spawn").Pool(2)
+    pool2.map(_one, warm[:2], chunksize=1)
     in_process(pool, warm[:1])
     # Ray starts its workers 15 nice levels below the raylet; for a side-by-side comparison they run at this
     # process's priority (on a shared machine nice 19 vs the others' 10 would measure the scheduler, not Ray)
@@ -137,7 +132,7 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     cl = runner.connect(None, 2)
     res: dict[str, list[float]] = {k: [] for k in ("in-process", "ray-1", "ray-2", "cpu-in", "cpu-ray", "tree-in",
-                                                   "tree-1", "tree-2", "machine")}
+                                                   "tree-1", "tree-2", "plain-2")}
     try:
         runner.run_tasks(warm, "none", lambda s, r: None, in_flight=4)  # both workers import and fly once
         cold = time.perf_counter() - t0
@@ -146,13 +141,13 @@ def main(argv=None) -> int:
             w_in, c_in, t_in = in_process(pool, batch)
             w1, c_ray, t1 = on_ray(batch, 1)
             w2, _, t2 = on_ray(batch, 4)
-            ms = machine_scaling(pool2)
+            ms = plain_two(pool2, batch)
             for key, v in (("in-process", w_in), ("ray-1", w1), ("ray-2", w2), ("cpu-in", c_in), ("cpu-ray", c_ray),
-                           ("tree-in", t_in), ("tree-1", t1), ("tree-2", t2), ("machine", ms)):
+                           ("tree-in", t_in), ("tree-1", t1), ("tree-2", t2), ("plain-2", ms)):
                 res[key].append(v)
             print(f"  repeat {k + 1}: s/run in-process {w_in:.3f}, ray-1 {w1:.3f}, ray-2 {w2:.3f}; CPU s/run "
                   f"in-process {c_in:.3f}, in a task {c_ray:.3f}; all processes {t_in:.3f} / {t1:.3f} / {t2:.3f}; "
-                  f"machine 2/1 {ms:.2f}x; load {os.getloadavg()[0]:.2f}", flush=True)
+                  f"plain processes 2/1 {w_in / ms:.2f}x; load {os.getloadavg()[0]:.2f}", flush=True)
     finally:
         runner.disconnect()
         pool.terminate()
@@ -163,10 +158,11 @@ def main(argv=None) -> int:
     print(f"load after: {os.getloadavg()}")
     print("| | s per run (median) | runs/min |")
     print("|---|---|---|")
-    for k in ("in-process", "ray-1", "ray-2"):
+    for k in ("in-process", "plain-2", "ray-1", "ray-2"):
         print(f"| {k} | {med[k]:.3f} | {60 / med[k]:.1f} |")
     print(f"throughput 2 workers / 1 worker: {speedup:.2f}x (median of per-repeat ratios; goal >= 1.6x)")
-    print(f"the machine's own 2-process / 1-process scaling (pure-Python loop, same moments): {med['machine']:.2f}x")
+    plain = statistics.median(a / b for a, b in zip(res["in-process"], res["plain-2"]))
+    print(f"control, the same runs on plain processes (multiprocessing, no Ray), 2 / 1: {plain:.2f}x")
     print(f"per-task overhead, 1 worker vs in-process: {overhead:+.1%} (median of per-repeat ratios; goal <= 10 %)")
     cpu_over = statistics.median(a / b - 1 for a, b in zip(res["tree-1"], res["tree-in"]))
     ceiling = statistics.median(2 * c / t for c, t in zip(res["cpu-ray"], res["tree-2"]))
@@ -176,7 +172,7 @@ def main(argv=None) -> int:
           f"{cpu_over:+.1%}; 2-worker ceiling on 2 idle cores (2 x task CPU / all CPU per run) {ceiling:.2f}x")
     print(f"cold start (Ray up + both workers' first task): {cold:.1f} s")
     print(json.dumps({"median": med, "speedup_2_over_1": speedup, "overhead_1_vs_inprocess": overhead,
-                      "cpu_overhead": cpu_over, "ceiling_2_workers": ceiling, "cold_s": cold, "raw": res}))
+                      "plain_2_over_1": plain, "cpu_overhead": cpu_over, "ceiling_2_workers": ceiling, "cold_s": cold, "raw": res}))
     return 0
 
 

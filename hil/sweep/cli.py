@@ -83,7 +83,7 @@ def add_sweep_parser(subparsers) -> argparse.ArgumentParser:
         "sweep", help="Monte-Carlo campaign over car parameters and noise seeds, on Ray (local or a cluster)",
         description="Run SCENARIO on many virtual cars: a seeded scrambled Sobol (or Latin-hypercube) design over "
         "the --param ranges, times --seeds noise seeds, each run a lockstep `hil run` (or `hil sim`) executed as a "
-        "Ray task. Writes DIR/runs.csv (one row per run), DIR/summary.json (pass rate with a 95 %% Wilson "
+        "Ray task. Writes DIR/runs.csv (one row per run), DIR/summary.json (pass rate with a 95 % Wilson "
         "interval, worst runs, Spearman sensitivity of the sideslip RMSE), DIR/sweep.png and the kept MCAP logs "
         "in DIR/logs/ (each reruns with `hil replay`). The same command on the same DIR resumes. Exit status: "
         "0 done, 1 cluster unreachable or runs left unfinished, 2 bad input, 130 interrupted.")

@@ -8,7 +8,9 @@ Why this shape:
   disk, a power cut) is cut off when the table is opened again.
 - Each row carries its run's key (a hash of its spec). Resume skips keys that
   are already in the table, and reading keeps the first row of a key, so the
-  table holds each run once even if it was ever written twice.
+  table holds each run once even if it was ever written twice. A key names a
+  run's inputs, not the code that flew it: after changing the controller or
+  the plant, start a new DIR (a `--controller` choice is in the key).
 - Columns: `key`, `sample` (design index), `seed`, the swept fields under
   their VehicleParams names, `pass`, `capture`, every key of
   `hil report --json` (the per-wheel lists as `<key>_FL` .. `<key>_RR`),
