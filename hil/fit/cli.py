@@ -10,6 +10,8 @@ import argparse
 import shlex
 import sys
 
+from protocol.cli import positive_float
+
 EXIT_OK, EXIT_UNIDENTIFIED, EXIT_USAGE = 0, 1, 2
 
 
@@ -21,16 +23,6 @@ def _free_list(text: str) -> tuple[str, ...]:
     if bad or not names:
         raise argparse.ArgumentTypeError(f"--free {text!r}: comma-separated fields of {field_names()}")
     return names
-
-
-def _positive(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: not a number") from None
-    if not v > 0 or v != v or v == float("inf"):
-        raise argparse.ArgumentTypeError(f"{text!r}: must be a positive finite number")
-    return v
 
 
 def add_fit_parser(sub) -> None:
@@ -54,8 +46,8 @@ def add_fit_parser(sub) -> None:
                    "profile the agent flew with, from the log's metadata)")
     p.add_argument("--free", type=_free_list, default=DEFAULT_FREE, metavar="NAMES",
                    help=f"comma-separated fields to fit (default {','.join(DEFAULT_FREE)})")
-    p.add_argument("--window", type=_positive, default=0.5, help="shooting window length [s] (default 0.5)")
-    p.add_argument("--max-rel-std", type=_positive, default=0.25,
+    p.add_argument("--window", type=positive_float, default=0.5, help="shooting window length [s] (default 0.5)")
+    p.add_argument("--max-rel-std", type=positive_float, default=0.25,
                    help="a parameter whose 1-sigma exceeds this fraction of its value is not identified (default 0.25)")
     p.add_argument("--no-eqmap", action="store_true", help="with --out: do not build the equilibrium map")
     p.set_defaults(func=cmd_fit)

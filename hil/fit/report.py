@@ -150,22 +150,21 @@ def plot(res: FitResult, out: str) -> None:
     import matplotlib.pyplot as plt
 
     pb, z = res.problem, res.z
-    y = pb.simulate(z).copy()
-    parts = pb.residual_parts(z)
-    t = np.concatenate([lg.t for lg in pb.logs])[pb.rows]
+    parts = pb.residual_parts(z)  # measured - model: the model's prediction is measured - residual
+    rows = pb.rows
+    t = np.concatenate([lg.t for lg in pb.logs])[rows]
     fig, ax = plt.subplots(2, 2, figsize=(15, 8))
     ax = ax.ravel()
-    gyro = pb.gyro[pb.rows]
-    ax[0].plot(t, gyro, ".", ms=1, label="gyro (measured)")
-    ax[0].plot(t, y[:, 1], ".", ms=1, label="model r (fitted)")
+    ax[0].plot(t, pb.gyro[rows], ".", ms=1, label="gyro (measured)")
+    ax[0].plot(t, pb.gyro[rows] - parts["gyro"], ".", ms=1, label="model r + gyro bias (fitted)")
     ax[0].set_ylabel("yaw rate [rad/s]")
     if res.has_accel:
-        ax[1].plot(t, pb.ay[pb.rows], ".", ms=1, label="a_y (measured)")
-        ax[1].plot(t, y[:, 7], ".", ms=1, label="model a_y")
+        ax[1].plot(t, pb.ay[rows], ".", ms=1, label="a_y (measured)")
+        ax[1].plot(t, pb.ay[rows] - parts["ay"], ".", ms=1, label="model a_y + bias")
         ax[1].set_ylabel("lateral specific force [m/s^2]")
-    ax[2].plot(t, pb.tau_meas[pb.rows][:, 3], ".", ms=1, label="RR torque (measured)")
-    ax[2].plot(t, y[:, 5], ".", ms=1, label="model RR torque")
-    ax[2].plot(t, pb.cmd[pb.rows][:, 3], ".", ms=1, label="RR command")
+    ax[2].plot(t, pb.tau_meas[rows][:, 3], ".", ms=1, label="RR torque (measured)")
+    ax[2].plot(t, pb.tau_meas[rows][:, 3] - parts["tau"][:, 3], ".", ms=1, label="model RR torque")
+    ax[2].plot(t, pb.cmd[rows][:, 3], ".", ms=1, label="RR command")
     ax[2].set_ylabel("torque [N m]")
     for k, v in parts.items():
         s = res.rms[k]

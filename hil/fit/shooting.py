@@ -33,7 +33,6 @@ from vehicle_agent.params import FIELDS, VehicleParams
 
 from .logread import CarLog
 
-N_OUT = 8  # u, r, tau1..4, ax, ay
 # weak prior on each window's start state: sigma of u0, v0, r0 around their initial guesses
 PRIOR_SIGMA = (5.0, 5.0, 5.0)
 # relative bounds of a free physical parameter around the base value (inside FIELDS' own bounds)
@@ -41,33 +40,8 @@ REL_BOUNDS = (0.1, 10.0)
 
 
 @njit
-def _simulate(k, x0, cmd, starts, lens, dt, out):
-    """Integrate every window from its start state; out[row] = (u, r, tau1..4, ax, ay) at each sample."""
-    row = 0
-    for w in range(x0.shape[0]):
-        u, v, r = x0[w, 0], x0[w, 1], x0[w, 2]
-        t1, t2, t3, t4 = x0[w, 3], x0[w, 4], x0[w, 5], x0[w, 6]
-        s = starts[w]
-        for j in range(lens[w]):
-            ax, ay = model_kernel.specific_force(u, v, r, t1, t2, t3, t4, k)
-            out[row, 0] = u
-            out[row, 1] = r
-            out[row, 2] = t1
-            out[row, 3] = t2
-            out[row, 4] = t3
-            out[row, 5] = t4
-            out[row, 6] = ax
-            out[row, 7] = ay
-            row += 1
-            if j + 1 < lens[w]:
-                c = cmd[s + j]
-                o = model_kernel.rk4(0.0, 0.0, 0.0, u, v, r, t1, t2, t3, t4, c[0], c[1], c[2], c[3], dt, k)
-                u, v, r, t1, t2, t3, t4 = o[3], o[4], o[5], o[6], o[7], o[8], o[9]
-
-
-@njit
 def _residuals(k, x0, cmd, starts, lens, dt, bias, omega, gyro, ax, ay, tau, use_accel, inv_rw, yw, isig, out):
-    """Scaled residuals (measured - model) / sigma, 11 per sample, in row order: _simulate fused with them.
+    """Scaled residuals (measured - model) / sigma, 11 per sample, in row order, integrating every window.
 
     bias: (W, 3) the window's log's (b_g, b_ax, b_ay); isig: 1/sigma of (omega, gyro, accel, tau);
     a NaN measurement gives a zero residual.
@@ -237,7 +211,6 @@ class Problem:
         self.row_window = np.repeat(np.arange(w.n), w.length)
         self.row_log = w.log[self.row_window]
         self.n_rows = len(self.rows)
-        self._out = np.empty((self.n_rows, N_OUT))
         self._res = np.empty((self.n_rows, 11))
         self._use_accel = np.array([self.layout.has_accel[li] for li in self.win.log])
         self.yw = np.array([y for (_, y) in base.wheel_xy])
@@ -291,42 +264,19 @@ class Problem:
         return xs
 
     # ------------------------------------------------------------------ residuals
-    def channels(self) -> list[tuple[str, int]]:
-        """(name, count) of the residual channels per sample, in row order."""
-        return [("omega", 4), ("gyro", 1), ("ax", 1), ("ay", 1), ("tau", 4)]
-
-    def simulate(self, z: np.ndarray) -> np.ndarray:
-        """(rows, 8) simulated u, r, tau1..4, ax, ay at every window sample."""
-        p = self.params(z)
-        k = model_kernel.consts(p)
-        L = self.layout
-        nw = z[L.n_global:].reshape(-1, 3)
-        x0 = np.empty((self.win.n, 7))
-        x0[:, :3] = nw
-        x0[:, 3:] = self.tau_meas[self.win.start]
-        _simulate(k, x0, self.cmd, self.win.start, self.win.length, self.dt, self._out)
-        return self._out
-
     def residual_parts(self, z: np.ndarray) -> dict[str, np.ndarray]:
-        """Unscaled residuals (measured - model) per channel, NaN where the measurement is missing."""
-        y = self.simulate(z)
-        p = self.params(z)
-        L = self.layout
+        """Unscaled residuals (measured - model) per channel at the window samples, NaN where not measured."""
+        res = self.residuals(z)[:self.n_rows * 11].reshape(-1, 11)
+        sg = self.sigmas
         rows = self.rows
-        u, r = y[:, 0], y[:, 1]
-        om_model = (u[:, None] - r[:, None] * self.yw[None, :]) / p.Rw
-        bg = np.zeros(self.n_rows)
-        bax = np.zeros(self.n_rows)
-        bay = np.zeros(self.n_rows)
-        for (li, b), c in L.bias_index.items():
-            m = self.row_log == li
-            (bg if b == "g" else bax if b == "ax" else bay)[m] = z[c]
+        nan_if = lambda x, missing: np.where(missing, np.nan, x)
+        acc = ~self.accel_rows
         return {
-            "omega": self.omega[rows] - om_model,
-            "gyro": self.gyro[rows] - (r + bg),
-            "ax": np.where(self.accel_rows, self.ax[rows] - (y[:, 6] + bax), np.nan),
-            "ay": np.where(self.accel_rows, self.ay[rows] - (y[:, 7] + bay), np.nan),
-            "tau": self.tau_meas[rows] - y[:, 2:6],
+            "omega": nan_if(res[:, 0:4] * sg.omega, ~np.isfinite(self.omega[rows])),
+            "gyro": nan_if(res[:, 4] * sg.gyro, ~np.isfinite(self.gyro[rows])),
+            "ax": nan_if(res[:, 5] * sg.accel, acc | ~np.isfinite(self.ax[rows])),
+            "ay": nan_if(res[:, 6] * sg.accel, acc | ~np.isfinite(self.ay[rows])),
+            "tau": nan_if(res[:, 7:11] * sg.tau, ~np.isfinite(self.tau_meas[rows])),
         }
 
     def _x0(self, z: np.ndarray) -> np.ndarray:
