@@ -245,7 +245,7 @@ def _fit(logs, base, free, window_s, max_rel_std, max_nfev, v_guess) -> FitResul
     p_out = base.with_(**{f: est[f].value for f in ids}) if ids else base
     biases = {f"{b}[{li}]": float(z[c]) for (li, b), c in L.bias_index.items()}
     parts = pb.residual_parts(z)
-    rms = {k: float(np.sqrt(np.nanmean(np.square(v)))) for k, v in parts.items()}
+    rms = {k: float(np.sqrt(np.nanmean(np.square(v)))) for k, v in parts.items() if np.isfinite(v).any()}
     return FitResult(params=p_out, base=base, estimates=est, corr_names=ids, corr=corr, biases=biases,
                      sigmas=pb.sigmas.as_dict(), rms=rms, n_windows=pb.win.n, n_samples=int(pb.win.length.sum()),
                      duration_s=float(sum(lg.duration_s for lg in logs)), logs=[lg.path for lg in logs],
