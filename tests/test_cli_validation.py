@@ -231,7 +231,8 @@ CONFIG_CASES = [
     ("--controller-params", lambda d: _controller_file(d, "w_r = [0.0, 0.0, -1.0, 1.0]", "w_r = [0.0, 1.0]"), "w_r"),
     ("--controller-params", lambda d: _controller_file(d, "u = 2.0", "u = 2.0\nspeed = 3"), "unknown key 'speed'"),
     ("--controller-params", lambda d: _controller_file(d, "beta_deg = -20.0", "beta_deg = -95"), "beta_deg"),
-    ("--controller-params", lambda d: _controller_file(d, "u = 2.0", "u = 9.0"), "no equilibrium"),
+    # (a drift the car cannot hold is no longer a start-up error: the plan flies the nearest feasible drift,
+    # or the agent refuses that one manoeuvre with the reason -- tests/test_robust_hold.py, tests/test_fit.py)
     ("--safety-limits", lambda d: "/nonexistent/s.toml", "cannot read"),
     ("--safety-limits", lambda d: _safety_file(d, "rate_max = -1"), "rate_max"),
     ("--safety-limits", lambda d: _safety_file(d, "link_timeout = nan"), "link_timeout"),

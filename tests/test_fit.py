@@ -156,12 +156,13 @@ def test_profile_round_trip_reaches_the_agent_and_the_run_metadata(fitted, tmp_p
 
 @pytest.mark.slow
 def test_the_fitted_profile_flies_the_paper_figure_eight_and_the_nominal_one_does_not(fitted, tmp_path):
-    """On this branch the existing controller is the paper's open-beta law (--controller paper elsewhere)."""
+    """Identification alone, with the paper's open-beta law (--controller paper), independent of the robust hold."""
     _, prof, _ = fitted
     tabs = {}
     for label, params in (("nominal", SIM), ("fitted", resolve(str(prof)))):
         out = tmp_path / f"{label}.mcap"
-        LockstepRun(RunConfig(scenario="figure-eight", params=params, plant_params=HIDDEN), out=str(out)).run()
+        LockstepRun(RunConfig(scenario="figure-eight", params=params, plant_params=HIDDEN, controller="paper"),
+                    out=str(out)).run()
         tabs[label] = report(str(out))[1]
     assert metrics.meets_paper(tabs["fitted"], "figure-eight") == [], tabs["fitted"]
     assert metrics.meets_paper(tabs["nominal"], "figure-eight") != []
@@ -200,13 +201,13 @@ _BAD = {"unknown field": ('name = "x"\n[params]\ngrip = 1.0\n', "unknown vehicle
         "missing file": (None, "does not exist"),
         "missing eqmap": ('name = "x"\neqmap = "nothere.npz"\n', "does not exist")}
 _CLIS = {"vehicle-agent": [sys.executable, "-m", "vehicle_agent.cli", "--can", "virtual:x", "--profile"],
-         "hil sim": [sys.executable, "-m", "hil.cli", "sim", "circle", "--out", "/nonexistent/x.mcap", "--profile"],
-         "hil run": [sys.executable, "-m", "hil.cli", "run", "sysid", "--out", "/nonexistent/x.mcap", "--profile"],
+         "hil sim": [sys.executable, "-m", "hil.cli", "sim", "circle", "--out", "x.mcap", "--profile"],
+         "hil run": [sys.executable, "-m", "hil.cli", "run", "sysid", "--out", "x.mcap", "--profile"],
          "hil demo": [sys.executable, "-m", "hil.cli", "demo", "--manoeuvre", "sysid", "--profile"],
          "equilibrium": [sys.executable, "-m", "vehicle_agent.equilibrium", "--u", "2", "--beta-deg", "-30", "--r",
                          "2.8", "--profile"],
          "eqmap build": [sys.executable, "-m", "vehicle_agent.eqmap", "build", "--r", "2.8", "--out",
-                         "/nonexistent/x.npz", "--profile"],
+                         "x.npz", "--profile"],
          "hil fit": [sys.executable, "-m", "hil.cli", "fit", "/nonexistent/x.mcap", "--base"]}
 
 

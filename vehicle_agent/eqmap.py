@@ -247,7 +247,12 @@ def register(path: str | Path, p: VehicleParams) -> EquilibriumMap:
 def map_for(p: VehicleParams) -> EquilibriumMap:
     """The map for p's physics: a registered one, else the shipped map (MapError/StaleMap if it is not p's)."""
     m = _REGISTERED.get(physics_hash(p))
-    return m if m is not None else load_default(p)
+    if m is not None:
+        return m
+    from .profiles import map_path  # a profile file's map (profiles itself imports nothing of eqmap)
+
+    path = map_path(p)
+    return register(path, p) if path is not None else load_default(p)
 
 
 def _locate(grid: np.ndarray, x: float) -> tuple[int, float]:

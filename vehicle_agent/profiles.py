@@ -100,16 +100,23 @@ def profile_from_dict(doc: dict[str, Any], path: Optional[Path] = None) -> Profi
     return Profile(params, base=base, overrides=checked, provenance=prov, path=path, eqmap=eq_path)
 
 
-def _register_map(path: Path, params: VehicleParams, where: str) -> None:
-    """Check the profile's equilibrium map is this car's and hand it to the plans (eqmap.map_for)."""
-    from .eqmap import MapError, register
+_MAP_PATHS: dict[VehicleParams, Path] = {}
 
+
+def _register_map(path: Path, params: VehicleParams, where: str) -> None:
+    """Remember the profile's equilibrium map for this car; eqmap.map_for(params) loads (and checks) it.
+
+    Only the file's existence is checked here: profiles imports nothing of eqmap (eqmap's own command line
+    reads profiles), so the map is read and matched to the car's physics when a plan first needs it.
+    """
     if not path.is_file():
         raise ProfileError(f"{where}: eqmap {path} does not exist")
-    try:
-        register(path, params)
-    except MapError as e:
-        raise ProfileError(f"{where}: eqmap: {e}") from None
+    _MAP_PATHS[params] = path
+
+
+def map_path(params: VehicleParams) -> Optional[Path]:
+    """The equilibrium map a loaded profile file named for this car, if any."""
+    return _MAP_PATHS.get(params)
 
 
 def resolve(spec: str) -> VehicleParams:
