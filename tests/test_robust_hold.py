@@ -231,7 +231,7 @@ def _end_error_deg(s):
     return [abs(math.degrees(s.beta[i] - s.ref_beta[i])) for i in ends]
 
 
-MISMATCHED = [("figure-eight", {"mu": 0.8}), ("figure-eight", {"mu": 1.0, "C_alpha": 55.0}),
+MISMATCHED = [("figure-eight", {"mu": 0.8}), ("figure-eight", {"mu": 0.9, "C_alpha": 55.0}),
               ("figure-eight", {"C_alpha": 37.0}), ("circle", {"mu": 0.9, "C_alpha": 55.0})]
 
 
@@ -263,14 +263,16 @@ def test_paper_law_misses_the_same_mismatched_car(tmp_path):
 def test_infeasible_drift_moves_the_reference_without_a_fault(tmp_path):
     """circle (2 m/s, -20 deg, 2.8 rad/s) does not exist at mu 0.8 (equilibrium CLI exit 1)."""
     assert eq.main(["--u", "2", "--beta-deg", "-20", "--r", "2.8", "--param", "mu=0.8"]) == 1
-    tab, s, events, states = _run(tmp_path, "circle", {"mu": 0.8}, plan_overrides={"hold_s": 8.0})
+    tab, s, events, states = _run(tmp_path, "circle", {"mu": 0.8})  # the full 20 s hold: the governor takes time
     feas = [e for e in events if "feasible" in e["text"] and e["source"] == "controller"]
     assert len(feas) == 1
     hold_r = [st["ref"]["r"] for st in states if st["phase"] == "hold"]
-    assert hold_r[0] == 2.8 and 2.5 < hold_r[-1] < 2.8  # moved, same direction, a little
+    # moved, same direction; the nearest feasible drift is r 2.72 (feasible.nearest_drift), the saturation
+    # governor is conservative and may step further, never more than governor_max_drop
+    assert hold_r[0] == 2.8 and 2.8 - rh.RobustParams().governor_max_drop - 1e-9 <= hold_r[-1] <= 2.75
     assert all(st["ref"]["beta"] == pytest.approx(math.radians(-20.0)) for st in states if st["phase"] == "hold")
     assert not any(st["safety_state"] == "faulted" for st in states)
-    assert max(_end_error_deg(s)) < 1.5  # holding the drift it flies
+    assert max(_end_error_deg(s)) < 1.0, _end_error_deg(s)  # holding the drift it flies
     assert tab["beta_rmse_deg"] < 2.0  # scored against the reference flown (hil report uses the logged ref)
 
 
