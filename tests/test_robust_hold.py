@@ -300,3 +300,17 @@ def test_set_params_switches_the_controller_and_refuses_bad_values():
     finally:
         run.agent_bus.shutdown()
         run.car_bus.shutdown()
+
+
+def test_replay_takes_the_controller_from_the_metadata_and_old_logs_are_paper():
+    from pathlib import Path
+
+    from hil import replay as R
+
+    log = R.open_log(str(Path(__file__).parent / "data" / "circle.mcap"))
+    assert log.meta["controller"] == "robust"  # the golden logs fly the default
+    assert R.agent_config(log, R.ReplayOptions())[0]["controller"] == "robust"
+    log.meta = {k: v for k, v in log.meta.items() if k != "controller"}  # a log from before issue 12
+    cfg, notes = R.agent_config(log, R.ReplayOptions())
+    assert cfg["controller"] == "paper" and any("'controller'" in n for n in notes)
+    assert R.agent_config(log, R.ReplayOptions(controller="robust"))[0]["controller"] == "robust"
