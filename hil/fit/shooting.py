@@ -37,12 +37,16 @@ from .logread import CarLog
 PRIOR_SIGMA = (5.0, 5.0, 5.0)
 # relative bounds of a free physical parameter around the base value (inside FIELDS' own bounds)
 REL_BOUNDS = (0.1, 10.0)
+MAX_STEP = 0.0051  # s, longest RK4 step of the shooting integration (one nominal 200 Hz period, with slack)
+MAX_GAP = 0.05  # s, a window never spans a longer gap between samples (the car's state is unknown across it)
 
 
 @njit
 def _residuals(k, x0, cmd, starts, lens, dt, bias, omega, gyro, ax, ay, tau, use_accel, inv_rw, yw, isig, out):
     """Scaled residuals (measured - model) / sigma, 11 per sample, in row order, integrating every window.
 
+    dt[i]: time from sample i to the next, over which command i is held (integrated in RK4 steps of at
+    most MAX_STEP: a late control period on a loaded host is longer, not skipped);
     bias: (W, 3) the window's log's (b_g, b_ax, b_ay); isig: 1/sigma of (omega, gyro, accel, tau);
     a NaN measurement gives a zero residual.
     """
@@ -80,8 +84,11 @@ def _residuals(k, x0, cmd, starts, lens, dt, bias, omega, gyro, ax, ay, tau, use
             row += 1
             if j + 1 < lens[w]:
                 c = cmd[i]
-                n = model_kernel.rk4(0.0, 0.0, 0.0, u, v, r, t1, t2, t3, t4, c[0], c[1], c[2], c[3], dt, k)
-                u, v, r, t1, t2, t3, t4 = n[3], n[4], n[5], n[6], n[7], n[8], n[9]
+                m = int(math.ceil(dt[i] / MAX_STEP - 1e-9))
+                h = dt[i] / m
+                for _ in range(m):
+                    n = model_kernel.rk4(0.0, 0.0, 0.0, u, v, r, t1, t2, t3, t4, c[0], c[1], c[2], c[3], h, k)
+                    u, v, r, t1, t2, t3, t4 = n[3], n[4], n[5], n[6], n[7], n[8], n[9]
 
 
 @dataclass(frozen=True)
@@ -112,7 +119,7 @@ class Windows:
 
 def make_windows(logs: Sequence[CarLog], offsets: Sequence[int], window_s: float, min_speed: float = 0.3,
                  dt: float = 0.005) -> Windows:
-    """Cut each log's live stretches (axes in closed loop, supervisor running) into windows.
+    """Cut each log's live stretches (axes in closed loop, supervisor running, no gap > MAX_GAP) into windows.
 
     A stretch's tail shorter than half a window joins the window before it; windows in which the car
     never exceeds min_speed (standing, nothing to learn) are left out, as are samples whose wheel or
@@ -123,6 +130,7 @@ def make_windows(logs: Sequence[CarLog], offsets: Sequence[int], window_s: float
     for li, (log, off) in enumerate(zip(logs, offsets)):
         ok = log.live & np.all(np.isfinite(log.omega), axis=1) & np.all(np.isfinite(log.tau_meas), axis=1) \
             & np.all(np.isfinite(log.tau_cmd), axis=1) & np.isfinite(log.gyro_z)
+        ok[:-1] &= np.diff(log.t) <= MAX_GAP  # a sample followed by a gap ends its stretch
         speed = np.abs(log.omega.mean(axis=1))
         i, n = 0, log.n
         while i < n:
@@ -201,7 +209,9 @@ class Problem:
         self.gyro = cat("gyro_z")
         self.ax = cat("ax")
         self.ay = cat("ay")
-        self.dt = float(np.median(np.diff(self.logs[0].t)))
+        self.dt = float(np.median(np.diff(self.logs[0].t)))  # nominal period (window length in samples)
+        # each sample's time to the next (the last sample of a log is never integrated from)
+        self.dts = np.concatenate([np.append(np.diff(lg.t), self.dt) for lg in self.logs])
         self.win = make_windows(self.logs, offs, window_s, dt=self.dt)
         if self.win.n == 0:
             raise ValueError("no stretch of the logs has the car moving under closed-loop torque control")
@@ -296,7 +306,7 @@ class Problem:
         p = self.params(z)
         sg = self.sigmas
         isig = np.array([1.0 / sg.omega, 1.0 / sg.gyro, 1.0 / sg.accel, 1.0 / sg.tau])
-        _residuals(model_kernel.consts(p), self._x0(z), self.cmd, self.win.start, self.win.length, self.dt,
+        _residuals(model_kernel.consts(p), self._x0(z), self.cmd, self.win.start, self.win.length, self.dts,
                    self._window_bias(z), self.omega, self.gyro, self.ax, self.ay, self.tau_meas, self._use_accel,
                    1.0 / p.Rw, self.yw, isig, self._res)
         prior = (z[self.layout.n_global:].reshape(-1, 3) - self.x0_guess) / np.array(PRIOR_SIGMA)
