@@ -325,3 +325,29 @@ def test_sysid_on_the_corner_cars_saturates_the_tyres_inside_the_envelope(car):
     sat = sum(max(model.utilisation(plant, *model.tire_forces(plant, x[3], x[4], x[5], x[6:10]))) > 0.999
               for x in X[::2])
     assert sat * 0.01 > 1.0  # seconds at the friction limit: what identifies mu
+
+
+def test_the_agent_refuses_what_it_cannot_fly_and_flies_the_rest(tmp_path):
+    """A controller file without [sysid] (an older one) and a car without the circle's drift still start."""
+    import can
+    import tomli_w
+
+    from hil.can_lockstep import LockstepLink
+    from vehicle_agent.can_io import CanIO
+    from vehicle_agent.clock import SimClock
+    from vehicle_agent.loop import Agent, AgentConfig
+    from vehicle_agent.odrive_driver import ODriveDriver
+
+    cfg = manoeuvres.load_params_file()
+    del cfg["sysid"]
+    f = tmp_path / "old.toml"
+    f.write_text(tomli_w.dumps(cfg))
+    bus = can.Bus(interface="lockstep", channel=f"refuse-{id(f)}", receive_own_messages=False)
+    try:
+        low = SIM.with_(mu=0.70, name="low")  # no equilibrium at the circle's -20 deg (findings)
+        agent = Agent(AgentConfig(params=low, controller_file=str(f)), CanIO(bus, ODriveDriver()),
+                      LockstepLink(lambda m: None), SimClock(0.0))
+        assert set(agent.plans) == {"figure-eight"}
+        assert "no [sysid] table" in agent.plan_errors["sysid"] and "circle" in agent.plan_errors
+    finally:
+        bus.shutdown()

@@ -78,8 +78,8 @@ class Agent:
         for name in MANOEUVRE_VERBS:
             try:
                 self.plans[name] = manoeuvres.plan(name, pfile, p, **dict(cfg.plan_overrides))
-            except InfeasibleEquilibrium as e:  # e.g. a low-grip car has no circle drift: refuse it, fly the rest
-                self.plan_errors[name] = str(e)
+            except (InfeasibleEquilibrium, manoeuvres.NoSysidTable) as e:  # e.g. a low-grip car has no circle
+                self.plan_errors[name] = str(e)  # drift: refuse that verb, fly the rest
         self.limits = limits or safety.load_limits(cfg.safety_file, p)
         self.sup = safety.initial()
         self.plan: Optional[ctl.Plan] = None

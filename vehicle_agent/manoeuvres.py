@@ -31,6 +31,10 @@ class ParamsError(ValueError):
     """The controller parameter file is missing a key or has a bad value."""
 
 
+class NoSysidTable(ParamsError):
+    """The controller parameter file has no [sysid] table (an older file): the car simply cannot fly sysid."""
+
+
 def load_params_file(path: str | Path | None = None) -> dict[str, Any]:
     p = Path(path) if path else DEFAULT_PARAMS_FILE
     try:
@@ -108,7 +112,7 @@ def plan(name: str, cfg: dict | None = None, p: VehicleParams = SIM, **over) -> 
 def _sysid_plan(cfg: dict, p: VehicleParams, over: dict) -> Plan:
     """The identification manoeuvre (vehicle_agent/sysid.py) from the [sysid] table."""
     if "sysid" not in cfg:
-        raise ParamsError("the controller parameter file has no [sysid] table")
+        raise NoSysidTable("the controller parameter file has no [sysid] table")
     cp = controller_params(cfg, p)
     try:
         return Plan("sysid", tuple(sysid.build(cfg["sysid"], p, cp.slew, Segment, over)))
