@@ -80,8 +80,8 @@ class Agent:
         for name in MANOEUVRE_VERBS:
             try:
                 self.plans[name] = manoeuvres.plan(name, pfile, p, **dict(cfg.plan_overrides))
-            except InfeasibleEquilibrium as e:  # no nearby drift either: refuse that manoeuvre, fly the rest
-                self.plan_errors[name] = str(e)
+            except (InfeasibleEquilibrium, manoeuvres.NoSysidTable) as e:  # no nearby drift either, or an
+                self.plan_errors[name] = str(e)  # older file without [sysid]: refuse that verb, fly the rest
         if cfg.controller not in robust_hold.CONTROLLERS:
             raise ValueError(f"controller {cfg.controller!r}: must be one of {', '.join(robust_hold.CONTROLLERS)}")
         # the robust hold's gains, designed now for every hold (never inside a control period)

@@ -29,6 +29,10 @@ DEFAULT_PARAMS_FILE = Path(__file__).with_name("controller_params.toml")
 MANOEUVRES = ("circle", "figure-eight", "sysid")
 
 
+class NoSysidTable(ParamsError):
+    """The controller parameter file has no [sysid] table (an older file): the car simply cannot fly sysid."""
+
+
 def load_params_file(path: str | Path | None = None) -> dict[str, Any]:
     p = Path(path) if path else DEFAULT_PARAMS_FILE
     try:
@@ -131,7 +135,7 @@ def plan(name: str, cfg: dict | None = None, p: VehicleParams = SIM, **over) -> 
 def _sysid_plan(cfg: dict, p: VehicleParams, over: dict) -> Plan:
     """The identification manoeuvre (vehicle_agent/sysid.py) from the [sysid] table."""
     if "sysid" not in cfg:
-        raise ParamsError("the controller parameter file has no [sysid] table")
+        raise NoSysidTable("the controller parameter file has no [sysid] table")
     cp = controller_params(cfg, p)
     try:
         return Plan("sysid", tuple(sysid.build(cfg["sysid"], p, cp.slew, Segment, over)))
