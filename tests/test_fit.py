@@ -226,9 +226,14 @@ def test_a_bad_profile_file_exits_2_with_one_line(cli, tmp_path):
 
 
 def test_a_profile_whose_eqmap_is_another_cars_is_refused(tmp_path):
+    """The map is matched to the car when a plan first asks for it (profiles imports nothing of eqmap)."""
     f = write_profile(tmp_path / "other.toml", SIM.with_(mu=0.9, name="other"), eqmap=str(eqmap.DEFAULT_MAP))
-    with pytest.raises(ProfileError, match="stale"):
-        load_profile(str(f))
+    prof = load_profile(str(f))
+    with pytest.raises(eqmap.StaleMap, match="stale"):
+        eqmap.map_for(prof.params)
+    with pytest.raises(ProfileError, match="does not exist"):
+        load_profile(str(write_profile(tmp_path / "gone.toml", SIM.with_(mu=0.9, name="gone"),
+                                       eqmap=str(tmp_path / "missing.npz"))))
 
 
 @pytest.mark.slow
