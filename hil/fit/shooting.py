@@ -42,11 +42,12 @@ MAX_GAP = 0.05  # s, a window never spans a longer gap between samples (the car'
 
 
 @njit
-def _residuals(k, x0, cmd, starts, lens, dt, bias, omega, gyro, ax, ay, tau, use_accel, inv_rw, yw, isig, out):
+def _residuals(k, x0, cmd, starts, lens, dt, max_step, bias, omega, gyro, ax, ay, tau, use_accel, inv_rw, yw, isig,
+               out):
     """Scaled residuals (measured - model) / sigma, 11 per sample, in row order, integrating every window.
 
     dt[i]: time from sample i to the next, over which command i is held (integrated in RK4 steps of at
-    most MAX_STEP: a late control period on a loaded host is longer, not skipped);
+    most max_step: a late control period on a loaded host is longer, not skipped);
     bias: (W, 3) the window's log's (b_g, b_ax, b_ay); isig: 1/sigma of (omega, gyro, accel, tau);
     a NaN measurement gives a zero residual.
     """
@@ -84,7 +85,7 @@ def _residuals(k, x0, cmd, starts, lens, dt, bias, omega, gyro, ax, ay, tau, use
             row += 1
             if j + 1 < lens[w]:
                 c = cmd[i]
-                m = int(math.ceil(dt[i] / MAX_STEP - 1e-9))
+                m = int(math.ceil(dt[i] / max_step - 1e-9))
                 h = dt[i] / m
                 for _ in range(m):
                     n = model_kernel.rk4(0.0, 0.0, 0.0, u, v, r, t1, t2, t3, t4, c[0], c[1], c[2], c[3], h, k)
@@ -306,7 +307,7 @@ class Problem:
         p = self.params(z)
         sg = self.sigmas
         isig = np.array([1.0 / sg.omega, 1.0 / sg.gyro, 1.0 / sg.accel, 1.0 / sg.tau])
-        _residuals(model_kernel.consts(p), self._x0(z), self.cmd, self.win.start, self.win.length, self.dts,
+        _residuals(model_kernel.consts(p), self._x0(z), self.cmd, self.win.start, self.win.length, self.dts, MAX_STEP,
                    self._window_bias(z), self.omega, self.gyro, self.ax, self.ay, self.tau_meas, self._use_accel,
                    1.0 / p.Rw, self.yw, isig, self._res)
         prior = (z[self.layout.n_global:].reshape(-1, 3) - self.x0_guess) / np.array(PRIOR_SIGMA)
