@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import argparse
 
-from protocol.cli import OneLineParser
+from protocol.cli import OneLineParser, positive_float as _positive_float
 import os
 import signal
 import sys
@@ -44,16 +44,6 @@ channels, sends a heartbeat to the car at 10 Hz, prints a line when the car's
 agent appears or goes away, and prints per-topic lost-message counts (from
 seq gaps) at exit. It stops on SIGINT/SIGTERM or after --duration and always
 finishes the MCAP file."""
-
-
-def _positive_float(s: str) -> float:
-    try:
-        v = float(s)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {s!r}") from None
-    if not v > 0 or v != v or v == float("inf"):
-        raise argparse.ArgumentTypeError(f"must be a positive number, got {s!r}")
-    return v
 
 
 def _nonneg_float(s: str) -> float:
