@@ -118,7 +118,7 @@ class Windows:
         return len(self.start)
 
 
-def make_windows(logs: Sequence[CarLog], offsets: Sequence[int], window_s: float, min_speed: float = 0.3,
+def make_windows(logs: Sequence[CarLog], offsets: Sequence[int], window_s: float, rw: float, min_speed: float = 0.3,
                  dt: float = 0.005) -> Windows:
     """Cut each log's live stretches (axes in closed loop, supervisor running, no gap > MAX_GAP) into windows.
 
@@ -147,17 +147,13 @@ def make_windows(logs: Sequence[CarLog], offsets: Sequence[int], window_s: float
                 b = min(a + L, j)
                 if j - b < L // 2:
                     b = j
-                if b - a >= 4 and np.max(speed[a:b]) * _rw(log) > min_speed:
+                if b - a >= 4 and np.max(speed[a:b]) * rw > min_speed:
                     st.append(off + a)
                     ln.append(b - a)
                     lg.append(li)
                 a = b
             i = j
     return Windows(np.array(st, np.int64), np.array(ln, np.int64), np.array(lg, np.int64))
-
-
-def _rw(log: CarLog) -> float:
-    return log.meta.get("_Rw", 0.048)
 
 
 @dataclass
@@ -191,7 +187,7 @@ class Problem:
     """The least-squares problem of one or more logs: residuals(z), its sparsity, start and bounds."""
 
     def __init__(self, logs: Sequence[CarLog], base: VehicleParams, free: Sequence[str], window_s: float = 0.5,
-                 sigmas: Sigmas = Sigmas(), v_guess: Sequence[np.ndarray] | None = None):
+                 sigmas: Sigmas = Sigmas()):
         unknown = [f for f in free if f not in FIELDS]
         if unknown:
             raise ValueError(f"cannot fit {', '.join(unknown)}: not a physical field ({', '.join(FIELDS)})")
@@ -199,8 +195,6 @@ class Problem:
         self.base = base
         self.free = tuple(free)
         self.sigmas = sigmas
-        for log in self.logs:
-            log.meta["_Rw"] = base.Rw
         offs = np.cumsum([0] + [lg.n for lg in self.logs])[:-1]
         self.offsets = offs
         cat = lambda name: np.concatenate([getattr(lg, name) for lg in self.logs])
@@ -213,7 +207,7 @@ class Problem:
         self.dt = float(np.median(np.diff(self.logs[0].t)))  # nominal period (window length in samples)
         # each sample's time to the next (the last sample of a log is never integrated from)
         self.dts = np.concatenate([np.append(np.diff(lg.t), self.dt) for lg in self.logs])
-        self.win = make_windows(self.logs, offs, window_s, dt=self.dt)
+        self.win = make_windows(self.logs, offs, window_s, base.Rw, dt=self.dt)
         if self.win.n == 0:
             raise ValueError("no stretch of the logs has the car moving under closed-loop torque control")
         self.layout = Layout(self.free, len(self.logs), tuple(lg.has_accel for lg in self.logs), self.win.n)
@@ -226,25 +220,21 @@ class Problem:
         self._use_accel = np.array([self.layout.has_accel[li] for li in self.win.log])
         self.yw = np.array([y for (_, y) in base.wheel_xy])
         self.accel_rows = np.array([self.layout.has_accel[li] for li in self.row_log])
-        self._x0_guess(v_guess)
+        self._x0_guess()
 
     # ------------------------------------------------------------------ parameters
     def params(self, z: np.ndarray) -> VehicleParams:
         kw = {f: float(z[i]) * float(getattr(self.base, f)) for i, f in enumerate(self.free)}
         return self.base.with_(**kw) if kw else self.base
 
-    def _x0_guess(self, v_guess) -> None:
-        w = self.win
-        s = w.start
+    def _x0_guess(self) -> None:
+        """Each window's start: u and r from the wheel speeds (no gyro bias in them), v = 0 (never measured)."""
+        s = self.win.start
         p = self.base
         om = self.omega[s]
         u0 = p.Rw * om.mean(axis=1)
         r0 = p.Rw * ((om[:, 1] + om[:, 3]) - (om[:, 0] + om[:, 2])) / (2.0 * p.b)
-        v0 = np.zeros(w.n)
-        if v_guess is not None:
-            vg = np.concatenate(list(v_guess))
-            v0 = np.where(np.isfinite(vg[s]), vg[s], 0.0)
-        self.x0_guess = np.column_stack([u0, v0, r0])
+        self.x0_guess = np.column_stack([u0, np.zeros(self.win.n), r0])
 
     def z0(self) -> np.ndarray:
         """Start: the base profile, zero biases, each window from its measured u, r and guessed v."""

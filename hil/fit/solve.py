@@ -165,7 +165,7 @@ def _reduced_information(S: np.ndarray, n_phys: int) -> np.ndarray:
 
 
 def fit(logs: Sequence[CarLog], base: VehicleParams, free: Sequence[str] = DEFAULT_FREE, window_s: float = 0.5,
-        max_rel_std: float = 0.25, max_nfev: int = 60, v_guess=None) -> FitResult:
+        max_rel_std: float = 0.25, max_nfev: int = 60) -> FitResult:
     """Fit the free fields of `base` to the logs; see the module docstring for the verdict.
 
     Runs on one core: BLAS threads are limited to one for the call (on a shared 2-core host a
@@ -174,12 +174,12 @@ def fit(logs: Sequence[CarLog], base: VehicleParams, free: Sequence[str] = DEFAU
     from threadpoolctl import threadpool_limits
 
     with threadpool_limits(limits=1):
-        return _fit(logs, base, free, window_s, max_rel_std, max_nfev, v_guess)
+        return _fit(logs, base, free, window_s, max_rel_std, max_nfev)
 
 
-def _fit(logs, base, free, window_s, max_rel_std, max_nfev, v_guess) -> FitResult:
+def _fit(logs, base, free, window_s, max_rel_std, max_nfev) -> FitResult:
     t0 = time.process_time()
-    pb = Problem(logs, base, free, window_s=window_s, v_guess=v_guess)
+    pb = Problem(logs, base, free, window_s=window_s)
     S = pb.sparsity()
     r1 = _solve(pb, pb.z0(), S, max_nfev)
     pb.sigmas = _rms_sigmas(pb, r1.x)
