@@ -353,7 +353,9 @@ def test_the_agent_refuses_what_it_cannot_fly_and_flies_the_rest(tmp_path):
         low = SIM.with_(mu=0.70, name="low")  # no equilibrium at the circle's -20 deg (findings)
         agent = Agent(AgentConfig(params=low, controller_file=str(f)), CanIO(bus, ODriveDriver()),
                       LockstepLink(lambda m: None), SimClock(0.0))
-        assert set(agent.plans) == {"figure-eight"}
-        assert "no [sysid] table" in agent.plan_errors["sysid"] and "circle" in agent.plan_errors
+        # the circle has no drift on this car: it flies the nearest feasible one (#12), announced in its notes
+        assert set(agent.plans) == {"circle", "figure-eight"}
+        assert any("not feasible" in n for n in agent.plans["circle"].notes)
+        assert "no [sysid] table" in agent.plan_errors["sysid"]
     finally:
         bus.shutdown()

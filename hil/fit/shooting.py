@@ -21,6 +21,7 @@ stay at the base profile's values.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Sequence
 
@@ -41,11 +42,12 @@ MAX_GAP = 0.05  # s, a window never spans a longer gap between samples (the car'
 
 
 @njit
-def _residuals(k, x0, cmd, starts, lens, dt, bias, omega, gyro, ax, ay, tau, use_accel, inv_rw, yw, isig, out):
+def _residuals(k, x0, cmd, starts, lens, dt, max_step, bias, omega, gyro, ax, ay, tau, use_accel, inv_rw, yw, isig,
+               out):
     """Scaled residuals (measured - model) / sigma, 11 per sample, in row order, integrating every window.
 
     dt[i]: time from sample i to the next, over which command i is held (integrated in RK4 steps of at
-    most MAX_STEP: a late control period on a loaded host is longer, not skipped);
+    most max_step: a late control period on a loaded host is longer, not skipped);
     bias: (W, 3) the window's log's (b_g, b_ax, b_ay); isig: 1/sigma of (omega, gyro, accel, tau);
     a NaN measurement gives a zero residual.
     """
@@ -83,7 +85,7 @@ def _residuals(k, x0, cmd, starts, lens, dt, bias, omega, gyro, ax, ay, tau, use
             row += 1
             if j + 1 < lens[w]:
                 c = cmd[i]
-                m = int(math.ceil(dt[i] / MAX_STEP - 1e-9))
+                m = int(math.ceil(dt[i] / max_step - 1e-9))
                 h = dt[i] / m
                 for _ in range(m):
                     n = model_kernel.rk4(0.0, 0.0, 0.0, u, v, r, t1, t2, t3, t4, c[0], c[1], c[2], c[3], h, k)
@@ -116,7 +118,7 @@ class Windows:
         return len(self.start)
 
 
-def make_windows(logs: Sequence[CarLog], offsets: Sequence[int], window_s: float, min_speed: float = 0.3,
+def make_windows(logs: Sequence[CarLog], offsets: Sequence[int], window_s: float, rw: float, min_speed: float = 0.3,
                  dt: float = 0.005) -> Windows:
     """Cut each log's live stretches (axes in closed loop, supervisor running, no gap > MAX_GAP) into windows.
 
@@ -145,17 +147,13 @@ def make_windows(logs: Sequence[CarLog], offsets: Sequence[int], window_s: float
                 b = min(a + L, j)
                 if j - b < L // 2:
                     b = j
-                if b - a >= 4 and np.max(speed[a:b]) * _rw(log) > min_speed:
+                if b - a >= 4 and np.max(speed[a:b]) * rw > min_speed:
                     st.append(off + a)
                     ln.append(b - a)
                     lg.append(li)
                 a = b
             i = j
     return Windows(np.array(st, np.int64), np.array(ln, np.int64), np.array(lg, np.int64))
-
-
-def _rw(log: CarLog) -> float:
-    return log.meta.get("_Rw", 0.048)
 
 
 @dataclass
@@ -189,7 +187,7 @@ class Problem:
     """The least-squares problem of one or more logs: residuals(z), its sparsity, start and bounds."""
 
     def __init__(self, logs: Sequence[CarLog], base: VehicleParams, free: Sequence[str], window_s: float = 0.5,
-                 sigmas: Sigmas = Sigmas(), v_guess: Sequence[np.ndarray] | None = None):
+                 sigmas: Sigmas = Sigmas()):
         unknown = [f for f in free if f not in FIELDS]
         if unknown:
             raise ValueError(f"cannot fit {', '.join(unknown)}: not a physical field ({', '.join(FIELDS)})")
@@ -197,8 +195,6 @@ class Problem:
         self.base = base
         self.free = tuple(free)
         self.sigmas = sigmas
-        for log in self.logs:
-            log.meta["_Rw"] = base.Rw
         offs = np.cumsum([0] + [lg.n for lg in self.logs])[:-1]
         self.offsets = offs
         cat = lambda name: np.concatenate([getattr(lg, name) for lg in self.logs])
@@ -211,7 +207,7 @@ class Problem:
         self.dt = float(np.median(np.diff(self.logs[0].t)))  # nominal period (window length in samples)
         # each sample's time to the next (the last sample of a log is never integrated from)
         self.dts = np.concatenate([np.append(np.diff(lg.t), self.dt) for lg in self.logs])
-        self.win = make_windows(self.logs, offs, window_s, dt=self.dt)
+        self.win = make_windows(self.logs, offs, window_s, base.Rw, dt=self.dt)
         if self.win.n == 0:
             raise ValueError("no stretch of the logs has the car moving under closed-loop torque control")
         self.layout = Layout(self.free, len(self.logs), tuple(lg.has_accel for lg in self.logs), self.win.n)
@@ -224,25 +220,21 @@ class Problem:
         self._use_accel = np.array([self.layout.has_accel[li] for li in self.win.log])
         self.yw = np.array([y for (_, y) in base.wheel_xy])
         self.accel_rows = np.array([self.layout.has_accel[li] for li in self.row_log])
-        self._x0_guess(v_guess)
+        self._x0_guess()
 
     # ------------------------------------------------------------------ parameters
     def params(self, z: np.ndarray) -> VehicleParams:
         kw = {f: float(z[i]) * float(getattr(self.base, f)) for i, f in enumerate(self.free)}
         return self.base.with_(**kw) if kw else self.base
 
-    def _x0_guess(self, v_guess) -> None:
-        w = self.win
-        s = w.start
+    def _x0_guess(self) -> None:
+        """Each window's start: u and r from the wheel speeds (no gyro bias in them), v = 0 (never measured)."""
+        s = self.win.start
         p = self.base
         om = self.omega[s]
         u0 = p.Rw * om.mean(axis=1)
         r0 = p.Rw * ((om[:, 1] + om[:, 3]) - (om[:, 0] + om[:, 2])) / (2.0 * p.b)
-        v0 = np.zeros(w.n)
-        if v_guess is not None:
-            vg = np.concatenate(list(v_guess))
-            v0 = np.where(np.isfinite(vg[s]), vg[s], 0.0)
-        self.x0_guess = np.column_stack([u0, v0, r0])
+        self.x0_guess = np.column_stack([u0, np.zeros(self.win.n), r0])
 
     def z0(self) -> np.ndarray:
         """Start: the base profile, zero biases, each window from its measured u, r and guessed v."""
@@ -305,7 +297,7 @@ class Problem:
         p = self.params(z)
         sg = self.sigmas
         isig = np.array([1.0 / sg.omega, 1.0 / sg.gyro, 1.0 / sg.accel, 1.0 / sg.tau])
-        _residuals(model_kernel.consts(p), self._x0(z), self.cmd, self.win.start, self.win.length, self.dts,
+        _residuals(model_kernel.consts(p), self._x0(z), self.cmd, self.win.start, self.win.length, self.dts, MAX_STEP,
                    self._window_bias(z), self.omega, self.gyro, self.ax, self.ay, self.tau_meas, self._use_accel,
                    1.0 / p.Rw, self.yw, isig, self._res)
         prior = (z[self.layout.n_global:].reshape(-1, 3) - self.x0_guess) / np.array(PRIOR_SIGMA)
