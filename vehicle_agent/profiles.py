@@ -5,8 +5,8 @@ accepts (DESIGN.md, "Cars that differ from the model"):
 
     name = "car0-2026-12-17"          # goes into logs as the profile name
     base = "sim"                      # built-in profile the fields override
-    eqmap = "car0.eqmap.npz"          # optional: equilibrium map for this car (relative to the file); checked
-                                      # against the car's physics when loaded, then the plans read it (eqmap.map_for)
+    eqmap = "car0.eqmap.npz"          # optional: equilibrium map for this car (relative to the file); matched
+                                      # to the car's physics when a plan first reads it (eqmap.map_for)
     [params]                          # physical fields of VehicleParams, checked against params.FIELDS
     mu = 0.78
     C_alpha = 41.2
