@@ -707,15 +707,9 @@ def _clean(x):
 
 def main(argv: Optional[list[str]] = None) -> int:
     """`python -m hil.fault_matrix ...`, the same as `hil faults ...` (its own parser: hil.cli imports this module)."""
-    from protocol.cli import OneLineParser, guarded
+    from protocol.cli import subcommand_main
 
-    def body(args: list[str]) -> int:
-        ap = OneLineParser(prog="hil")
-        add_faults_parser(ap.add_subparsers(dest="cmd", required=True))
-        a = ap.parse_args(["faults", *args])
-        return a.func(a)
-
-    return guarded("hil faults", body, argv)
+    return subcommand_main("hil", "faults", add_faults_parser, argv)
 
 
 if __name__ == "__main__":

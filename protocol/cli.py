@@ -122,3 +122,16 @@ def guarded(prog: str, body: Callable[[list[str]], int], argv: Optional[Sequence
     if rc == EXIT_OK and worker_crashed:
         return EXIT_FAIL
     return rc
+
+
+def subcommand_main(prog: str, name: str, add_parser: Callable, argv: Optional[Sequence[str]] = None) -> int:
+    """`python -m <module> ARGS` as `<prog> <name> ARGS`: one subcommand's parser (added by add_parser to a
+    fresh OneLineParser) run under guarded(). For modules the program's own cli imports, which therefore
+    cannot import that cli back."""
+    def body(args: list[str]) -> int:
+        ap = OneLineParser(prog=prog)
+        add_parser(ap.add_subparsers(dest="cmd", required=True))
+        a = ap.parse_args([name, *args])
+        return a.func(a)
+
+    return guarded(f"{prog} {name}", body, argv)

@@ -195,15 +195,9 @@ def _cmd_replay(a) -> int:
 
 def main(argv: Optional[list[str]] = None) -> int:
     """`python -m hil.replay ...`, the same as `hil replay ...` (its own parser: hil.cli imports this module)."""
-    from protocol.cli import OneLineParser, guarded
+    from protocol.cli import subcommand_main
 
-    def body(args: list[str]) -> int:
-        ap = OneLineParser(prog="hil")
-        add_replay_parser(ap.add_subparsers(dest="cmd", required=True))
-        a = ap.parse_args(["replay", *args])
-        return a.func(a)
-
-    return guarded("hil replay", body, argv)
+    return subcommand_main("hil", "replay", add_replay_parser, argv)
 
 
 if __name__ == "__main__":
