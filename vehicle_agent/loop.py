@@ -12,7 +12,7 @@ lockstep HIL (SimClock, a python-can bus shared with the emulators, LocalLink).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from typing import Any, Optional, Protocol
 
 from protocol import messages as msg
@@ -223,8 +223,6 @@ class Agent:
                 # supervisor's ramp comes when the controller is done (notes/stopping.md)
                 pc.reply(True, self._enter_stop(t, "operator stop"))
                 continue
-            if sv == "start" and self.plan is not None and self.sup.state == safety.State.ARMED:
-                pass
             pending.append((pc, v, sv))
             verbs.append(sv)
             if v == "estop":
