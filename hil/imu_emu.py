@@ -17,12 +17,10 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass
-from typing import Optional
 
 import numpy as np
 
 from protocol import imu_node
-from protocol.wire import FrameError
 
 G = 9.81
 _GYRO_SAT = int(imu_node.ImuFlags.GYRO_SATURATED)

@@ -12,7 +12,6 @@ agent's telemetry (both processes share the host's monotonic time base).
 from __future__ import annotations
 
 import math
-import sys
 import threading
 from typing import Callable, Optional
 

@@ -10,9 +10,11 @@ from __future__ import annotations
 import math
 from typing import Optional
 
-from ground_station.series import load_series  # noqa: F401 - importable from here, as before
+from ground_station import series as _series
 from protocol import keys, messages as msg
 from protocol.mcap_log import McapLogError, McapLogWriter
+
+load_series = _series.load_series  # importable from here, as before the log analysis moved
 
 
 _can_frame_json = msg.can_frame_json

@@ -1,8 +1,6 @@
 """`hil sim`: the lockstep simulation without CAN, written to MCAP."""
 from __future__ import annotations
 
-import sys
-from dataclasses import replace
 from typing import Optional
 
 from protocol import messages as msg

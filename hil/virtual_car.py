@@ -7,7 +7,6 @@ The car only ever talks CAN, so the agent cannot tell it from the real one.
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from typing import Callable, Optional
 

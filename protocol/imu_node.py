@@ -40,7 +40,7 @@ from dataclasses import dataclass, field
 from enum import IntFlag
 from typing import Iterable
 
-from .wire import FrameError, check_dlc, crc8, is_int, sign_extend, to_raw
+from .wire import FrameError, check_dlc, crc8, is_int, to_raw
 
 __all__ = [
     "GYRO_ID",

@@ -811,7 +811,7 @@ _ENCODER = json.JSONEncoder(ensure_ascii=True, allow_nan=False, separators=(",",
 try:
     # _ENCODER.encode(d) builds this C encoder afresh on every call (json.encoder.iterencode);
     # one instance with the same settings gives the same text without that cost.
-    from json.encoder import c_make_encoder as _c_make_encoder, encode_basestring_ascii as _ascii_str
+    from json.encoder import c_make_encoder as _c_make_encoder  # _ascii_str: imported above
 
     _C_ENCODER = _c_make_encoder(None, _ENCODER.default, _ascii_str, None, ":", ",", False, False, False)
 except (ImportError, TypeError):  # pragma: no cover - a Python without the C accelerator

@@ -12,7 +12,6 @@ delay the loop by at most `max_rx_per_poll` decodes and never stalls it.
 from __future__ import annotations
 
 import errno
-import math
 import os
 from collections import Counter
 from dataclasses import dataclass, field

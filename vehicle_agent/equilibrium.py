@@ -29,7 +29,6 @@ the mirrored answer is still checked against the real residual.
 """
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import sys

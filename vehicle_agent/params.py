@@ -88,7 +88,7 @@ class FieldSpec:
         if not math.isfinite(v):
             raise ParamError(f"{name}={value!r}: must be finite, in [{self.lo:g}, {self.hi:g}]{self._u}")
         if v < self.lo or v > self.hi or (self.lo == 0.0 and v <= 0.0):
-            lo = f"(0" if self.lo == 0.0 else f"[{self.lo:g}"
+            lo = "(0" if self.lo == 0.0 else f"[{self.lo:g}"
             raise ParamError(f"{name}={value!r}: out of range {lo}, {self.hi:g}]{self._u} ({self.doc})")
         return v
 

@@ -52,9 +52,13 @@ from ..jit import HAVE_NUMBA
 from ..params import SIM, VehicleParams
 from . import ukf_filterpy
 from .linalg import chol_lower
-from .ukf_filterpy import _BatchedUKF, _VectorMerwePoints  # noqa: F401 - importable from here, as before the split
 from .ukf_kernel_filter import _KernelFilter
-from .ukf_layout import DIM_Z, IBG, IBX, IBY, IK, IR, IU, IV, MEAS_NAMES, STATE_NAMES  # noqa: F401
+from . import ukf_layout
+from .ukf_layout import DIM_Z, IBG, IBX, IBY, IK, IR, IU, IV, MEAS_NAMES
+
+# importable from here, as before the split (tests and bench import them from ukf)
+_BatchedUKF, _VectorMerwePoints = ukf_filterpy._BatchedUKF, ukf_filterpy._VectorMerwePoints
+STATE_NAMES = ukf_layout.STATE_NAMES
 
 FLAGS = (
     "gyro_missing", "accel_missing", "imu_missing", "wheels_partial", "wheels_missing",
