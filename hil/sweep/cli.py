@@ -29,19 +29,6 @@ def _range_arg(text: str):
         raise argparse.ArgumentTypeError(str(e)) from None
 
 
-def _count_arg(what: str):
-    def conv(text: str) -> int:
-        try:
-            n = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{what} {text!r} is not a whole number") from None
-        if n < 1:
-            raise argparse.ArgumentTypeError(f"{what} must be >= 1, got {n}")
-        return n
-    conv.__name__ = what
-    return conv
-
-
 def _hold_arg(text: str) -> float:
     import math
 
@@ -90,12 +77,12 @@ def add_sweep_parser(subparsers) -> argparse.ArgumentParser:
         "in DIR/logs/ (each reruns with `hil replay`). The same command on the same DIR resumes. Exit status: "
         "0 done, 1 cluster unreachable or runs left unfinished, 2 bad input, 130 interrupted.")
     p.add_argument("scenario", choices=SCENARIOS, help="manoeuvre to fly")
-    p.add_argument("--samples", type=_count_arg("--samples"), required=True, metavar="N",
+    p.add_argument("--samples", type=at.positive_int, required=True, metavar="N",
                    help="design points (cars)")
     p.add_argument("--param", type=_range_arg, action="append", default=[], metavar="NAME=LO:HI",
                    help=f"a swept field of the virtual car (repeatable; the agent keeps its profile); NAME one of "
                    f"{field_names()}")
-    p.add_argument("--seeds", type=_count_arg("--seeds"), default=1, metavar="K",
+    p.add_argument("--seeds", type=at.positive_int, default=1, metavar="K",
                    help="noise seeds 0..K-1 per design point (default 1)")
     p.add_argument("--controller", choices=["robust", "paper"], default=None,
                    help="the agent's drift controller (default: the agent's default)")
@@ -107,7 +94,7 @@ def add_sweep_parser(subparsers) -> argparse.ArgumentParser:
                    "--runner run log reruns with `hil replay LOG --closed-loop`, a sim log is for `hil report`")
     p.add_argument("--address", type=_address_arg, default=None, metavar="auto|HOST:PORT",
                    help="join this Ray cluster (default: start a local Ray on this machine's cores)")
-    p.add_argument("--workers", type=_count_arg("--workers"), default=None, metavar="W",
+    p.add_argument("--workers", type=at.positive_int, default=None, metavar="W",
                    help="runs at a time (local default: the machine's cores; cluster default: all its CPUs)")
     p.add_argument("--runner", choices=RUNNERS, default="run",
                    help="run: the agent's real loop over CAN, lockstep (default); sim: hil sim, no CAN (faster)")
