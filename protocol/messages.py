@@ -1124,6 +1124,9 @@ class CanStats(Message):
     error_frames: int = fld("CAN error frames seen", min=0)
     bus_load: float = fld("bus load, fraction of bit rate", min=0.0)
     age_ms: list[Optional[float]] = fld("time since last frame from each node", unit="ms", item_min=0.0)
+    tx_errors: int = fld("sends the kernel refused (ENOBUFS, ENETDOWN, ...)", min=0, default=0, omit_default=True)
+    rx_dropped: Optional[int] = fld("frames the kernel dropped before the agent read them (SO_RXQ_OVFL); "
+                                    "null where not readable", min=0, default=None, omit_default=True)
 
 
 @_message("drift.Event", "event")
