@@ -1,6 +1,7 @@
 """Fault injection (hil.faults) and the fault matrix (hil.fault_matrix), judged from the plant's truth."""
 from __future__ import annotations
 
+import argparse
 import io
 import json
 import math
@@ -387,7 +388,7 @@ def _check_numbers(r: fm.Row) -> None:
 def test_matrix_subset_through_the_cli_json(tmp_path):
     """Two representative rows (the controlled stop with disarm, an immediate e-stop on the bus) via `hil faults`."""
     out = io.StringIO()
-    ap = fm.argparse.ArgumentParser()
+    ap = argparse.ArgumentParser()
     fm.add_faults_parser(ap.add_subparsers(dest="cmd"))
     a = ap.parse_args(["faults", "--json", "--quiet", "--only", "link-loss", "--only", "estop-can",
                        "--out-dir", str(tmp_path)])
@@ -408,7 +409,7 @@ def test_matrix_subset_through_the_cli_json(tmp_path):
 
 
 def test_cli_rejects_unknown_rows_and_lists():
-    ap = fm.argparse.ArgumentParser()
+    ap = argparse.ArgumentParser()
     fm.add_faults_parser(ap.add_subparsers(dest="cmd"))
     assert fm.cmd_faults(ap.parse_args(["faults", "--only", "bogus"])) == 2
     out = io.StringIO()
