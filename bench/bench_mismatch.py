@@ -44,6 +44,7 @@ EXTRA = [({"m": 6.3}, 0.0), ({"m": 7.7}, 0.0), ({"Iz": 0.144}, 0.0), ({"Iz": 0.2
 CASES = GRID + EXTRA
 SPIN_BETA_DEG = 60.0
 WRONG_DEG = 8.0
+DRIFTS = tuple(metrics.PAPER)  # the manoeuvres the paper scores (not sysid)
 
 
 def label(over: dict, lat_ms: float) -> str:
@@ -105,7 +106,7 @@ def key(r: dict) -> tuple:
 def markdown(rows: list[dict], controllers: list[str]) -> str:
     by = {key(r): r for r in rows}
     out = []
-    for scen in manoeuvres.MANOEUVRES:
+    for scen in DRIFTS:
         ref = metrics.PAPER[scen]["beta_rmse_deg"]
         out.append(f"\n**{scen}** (paper's sideslip RMSE {ref} deg)\n")
         out.append("| car | drift exists | " + " | ".join(f"{c}: met / beta RMSE [deg]" for c in controllers) + " |")
@@ -138,7 +139,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--controller", nargs="+", default=["paper", "robust"], choices=["paper", "robust"])
     ap.add_argument("--json", default="bench/mismatch_results.jsonl", help="results file (appended, resumed)")
-    ap.add_argument("--only", choices=list(manoeuvres.MANOEUVRES), default=None)
+    ap.add_argument("--only", choices=list(DRIFTS), default=None)
     ap.add_argument("--markdown", action="store_true", help="only print the table from the results file")
     a = ap.parse_args(argv)
     path = Path(a.json)
@@ -147,7 +148,7 @@ def main(argv=None) -> int:
     if not a.markdown:
         print(f"command: python bench/bench_mismatch.py --controller {' '.join(a.controller)}", file=sys.stderr)
         for c in a.controller:
-            for scen in ([a.only] if a.only else manoeuvres.MANOEUVRES):
+            for scen in ([a.only] if a.only else DRIFTS):
                 for over, lat in CASES:
                     k = (scen, json.dumps(over, sort_keys=True), lat, c)
                     if k in done:

@@ -444,7 +444,7 @@ def test_compiled_kernel_matches_filterpy_backend(tuning, scheme, grip):
         np.testing.assert_allclose(a.P, b.P, rtol=0, atol=1e-9)
     print(f"kernel vs filterpy ({scheme}, grip {grip}): max |dx| {worst_x:.2e}, max rel dNIS {worst_nis:.2e}")
     assert worst_x < 1e-8 and worst_nis < 1e-8
-    assert a.n == (7 if grip else 6)
+    assert a.n == (9 if grip else 6)  # grip scale and the two disturbances, or none
 
 
 def test_vector_sigma_points_equal_filterpys():

@@ -1,19 +1,23 @@
 """Sideslip UKF: the paper's double-track model driven by the measured wheel torques.
 
-State (n = 7, or 6 with the grip state off):
+State (n = 9; 7 with the disturbances off, 6 with the grip state off too):
 
-    x = [u, v, r, b_gyro, b_ax, b_ay, k]
+    x = [u, v, r, b_gyro, b_ax, b_ay, k, d_r, d_u]
 
 u, v, r are the body velocities of vehicle_agent.model; b_* are slowly
 varying sensor biases (random walks); k is a grip scale on the filter's tyre
-model (see ukf_tuning.toml). The process model integrates the model's
+model; d_r and d_u are a yaw-moment and a longitudinal disturbance
+(dr = Mz/Iz + d_r, du = sum Fx/m + v r + d_u, d_u also in a_x), Gauss-Markov
+states that take up what one grip scale cannot: a cornering stiffness off
+in the other direction from the friction, a mass or torque constant 10 %
+off (see ukf_tuning.toml). The process model integrates the model's
 (du, dv, dr) with RK4, holding the torques reported on CAN over the step:
 they are known inputs, not states, so the filter needs no motor model.
 
 Measurements, any subset per update (NaN or None means absent):
 
     gyro_r = r + b_gyro                      (rad/s)
-    ax     = sum Fx / m + b_ax               (specific force, m/s^2)
+    ax     = sum Fx / m + d_u + b_ax         (specific force, m/s^2)
     ay     = sum Fy / m + b_ay
     w_i    = (u - r y_i) / Rw, i = FL..RR    (wheel angular speed, rad/s)
 
@@ -54,7 +58,7 @@ from . import ukf_filterpy
 from .linalg import chol_lower
 from .ukf_kernel_filter import _KernelFilter
 from . import ukf_layout
-from .ukf_layout import DIM_Z, IBG, IBX, IBY, IK, IR, IU, IV, MEAS_NAMES
+from .ukf_layout import DIM_Z, IBG, IBX, IBY, IDR, IDU, IK, IR, IU, IV, MEAS_NAMES
 
 # importable from here, as before the split (tests and bench import them from ukf)
 _BatchedUKF, _VectorMerwePoints = ukf_filterpy._BatchedUKF, ukf_filterpy._VectorMerwePoints
@@ -92,6 +96,10 @@ class UkfTuning:
     grip_std: float
     grip_min: float
     grip_max: float
+    dist_enabled: bool
+    dist_tau: float
+    dist_std_r: float
+    dist_std_u: float
     r_gyro: float
     r_accel_x: float
     r_accel_y: float
@@ -102,6 +110,8 @@ class UkfTuning:
     p0_gyro_bias: float
     p0_accel_bias: float
     p0_grip: float
+    p0_dist_r: float
+    p0_dist_u: float
     scheme: str
     max_substep: float
     max_substeps: int
@@ -120,10 +130,12 @@ class UkfTuning:
                     "accel_bias": "q_accel_bias"},
         "grip": {"enabled": "grip_enabled", "tau": "grip_tau", "std": "grip_std",
                  "min": "grip_min", "max": "grip_max"},
+        "disturbance": {"enabled": "dist_enabled", "tau": "dist_tau", "yaw": "dist_std_r", "longitudinal": "dist_std_u"},
         "measurement": {"gyro": "r_gyro", "accel_x": "r_accel_x", "accel_y": "r_accel_y",
                         "wheel": "r_wheel"},
         "initial": {"u": "p0_u", "v": "p0_v", "r": "p0_r", "gyro_bias": "p0_gyro_bias",
-                    "accel_bias": "p0_accel_bias", "grip": "p0_grip"},
+                    "accel_bias": "p0_accel_bias", "grip": "p0_grip",
+                    "disturbance_yaw": "p0_dist_r", "disturbance_longitudinal": "p0_dist_u"},
         "numerics": {"scheme": "scheme", "max_substeps": "max_substeps", "stiff_z": "stiff_z",
                      "model_v_eps": "model_v_eps", "max_substep": "max_substep", "min_speed_beta": "min_speed_beta",
                      "eig_floor": "eig_floor", "max_abs_speed": "max_abs_speed",
@@ -135,9 +147,10 @@ class UkfTuning:
             if name.startswith("_"):
                 continue
             val = getattr(self, name)
-            if name == "grip_enabled":
+            if name in ("grip_enabled", "dist_enabled"):
                 if not isinstance(val, bool):
-                    raise TuningError("grip.enabled must be true or false")
+                    raise TuningError(f"{'grip' if name == 'grip_enabled' else 'disturbance'}.enabled "
+                                      "must be true or false")
                 continue
             if name == "scheme":
                 if val not in ("euler", "rk2", "rk4"):
@@ -148,7 +161,9 @@ class UkfTuning:
             if name not in ("beta", "kappa") and val < 0:
                 raise TuningError(f"tuning value {name} must be >= 0, got {val!r}")
         for name in ("alpha", "force_error_time", "grip_tau", "grip_std", "r_gyro", "r_accel_x", "r_accel_y", "r_wheel",
-                     "p0_u", "p0_v", "p0_r", "p0_gyro_bias", "p0_accel_bias", "p0_grip", "max_substep", "stiff_z", "max_substeps"):
+                     "p0_u", "p0_v", "p0_r", "p0_gyro_bias", "p0_accel_bias", "p0_grip", "dist_tau", "dist_std_r", "dist_std_u",
+                     "p0_dist_r", "p0_dist_u",
+                     "max_substep", "stiff_z", "max_substeps"):
             if getattr(self, name) <= 0:
                 raise TuningError(f"tuning value {name} must be > 0")
         if not self.grip_min < 1.0 < self.grip_max:
@@ -280,7 +295,8 @@ class SideslipUKF:
         self.dt = float(dt)
         self.batched = batched
         self.grip = self.t.grip_enabled
-        self.n = 7 if self.grip else 6
+        self.dist = self.t.dist_enabled and self.grip
+        self.n = 6 + self.grip + 2 * self.dist
         t = self.t
         self._yi = np.array([xy[1] for xy in params.wheel_xy])
         self._yi_list = self._yi.tolist()
@@ -291,6 +307,8 @@ class SideslipUKF:
         p0 = [t.p0_u, t.p0_v, t.p0_r, t.p0_gyro_bias, t.p0_accel_bias, t.p0_accel_bias]
         if self.grip:
             p0.append(t.p0_grip)
+        if self.dist:
+            p0 += [t.p0_dist_r, t.p0_dist_u]
         self._P0 = np.diag(np.array(p0) ** 2)
         self._bind_model()
         self._wheel_u_of = None
@@ -430,6 +448,10 @@ class SideslipUKF:
         q[3:6] = self._qc[3:6] * dt
         if self.grip:
             q[IK] = self.t.grip_std ** 2 * (1.0 - math.exp(-2.0 * dt / self.t.grip_tau))
+        if self.dist:
+            a = 1.0 - math.exp(-2.0 * dt / self.t.dist_tau)
+            q[IDR] = self.t.dist_std_r ** 2 * a
+            q[IDU] = self.t.dist_std_u ** 2 * a
         return np.diag(q)
 
     def _condition(self, flags: set[str], check_pd: bool = True) -> None:

@@ -35,7 +35,7 @@ from filterpy.kalman import unscented_transform
 from .. import model
 from ..params import VehicleParams
 from .linalg import add_reduce, chol_lower, inv, uclip
-from .ukf_layout import DIM_Z, IBG, IBX, IBY, IK, IR, IU, IV
+from .ukf_layout import DIM_Z, IBG, IBX, IBY, IDR, IDU, IK, IR, IU, IV
 
 
 def make_filter(n: int, dt: float, tuning, sigma_model: "SigmaModel", sqrt,
@@ -182,6 +182,7 @@ class SigmaModel:
 
     def __init__(self, pm: VehicleParams, p: VehicleParams, tuning, grip: bool):
         self.pm, self.p, self.t, self.grip = pm, p, tuning, grip
+        self.dist = grip and tuning.dist_enabled
         self._xi = np.array([xy[0] for xy in p.wheel_xy])
         self._yi = np.array([xy[1] for xy in p.wheel_xy])
         fmax = pm.mu * pm.Fz
@@ -278,6 +279,10 @@ class SigmaModel:
                 self.uvr_dot_rows, X[:, IU], X[:, IV], X[:, IR], k, tau, dt, nsub)
         if self.grip:
             X[:, IK] = 1.0 + (X[:, IK] - 1.0) * math.exp(-dt / self.t.grip_tau)
+        if self.dist:  # d_r, d_u held over the step (as the kernel)
+            X[:, IR] += dt * X[:, IDR]
+            X[:, IU] += dt * X[:, IDU]
+            X[:, IDR:IDU + 1] *= math.exp(-dt / self.t.dist_tau)
         return X
 
     def hx_batch(self, X: np.ndarray, mask: np.ndarray, tau: np.ndarray) -> np.ndarray:
@@ -293,6 +298,8 @@ class SigmaModel:
             if k is not None:
                 A *= k
             Z[:, 1:3] = A.T + X[:, IBX:IBY + 1]
+            if self.dist:
+                Z[:, 1] += X[:, IDU]
             Z[:, 3:] = ui / self.p.Rw  # ui = u - r y_i, the wheel speeds' numerator
         else:
             Z[:, 3:] = (u[:, None] - r[:, None] * self._yi[None, :]) / self.p.Rw
@@ -315,6 +322,10 @@ class SigmaModel:
             [float(t) for t in tau], dt, nsub)
         if self.grip:
             x[IK] = 1.0 + (x[IK] - 1.0) * math.exp(-dt / self.t.grip_tau)
+        if self.dist:
+            x[IR] += dt * x[IDR]
+            x[IU] += dt * x[IDU]
+            x[IDR:IDU + 1] *= math.exp(-dt / self.t.dist_tau)
         return x
 
     def hx_point(self, x: np.ndarray, mask: np.ndarray, tau: np.ndarray) -> np.ndarray:
@@ -324,7 +335,7 @@ class SigmaModel:
         if mask[1] or mask[2]:
             k = min(max(float(x[IK]), self.t.grip_min), self.t.grip_max) if self.grip else None
             _, _, _, ax, ay = self.uvr_dot_point(u, v, r, k, [float(t) for t in tau])
-            z[1] = ax + x[IBX]
+            z[1] = ax + x[IBX] + (x[IDU] if self.dist else 0.0)
             z[2] = ay + x[IBY]
         z[3:] = (u - r * self._yi) / self.p.Rw
         return z[mask]

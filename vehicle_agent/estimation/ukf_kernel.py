@@ -6,8 +6,8 @@ definiteness, resets); this module is its arithmetic on plain float64 arrays: Me
 point (the filter's copy of the paper's model with the grip scale), the
 unscented transform, the measurement model and the Kalman update. It is the
 algorithm of filterpy's UnscentedKalmanFilter (which ukf_filterpy.py runs as the
-reference backend, `backend="filterpy"`), written as loops over n <= 7 states
-and 2n + 1 <= 15 sigma points; at this size numpy's per-call overhead is
+reference backend, `backend="filterpy"`), written as loops over n <= 9 states
+and 2n + 1 <= 19 sigma points; at this size numpy's per-call overhead is
 most of the cost, and the agent runs the filter every 5 ms.
 
 Results agree with the filterpy backend to rounding (summation order of the
@@ -24,7 +24,7 @@ import math
 import numpy as np
 
 from ..jit import njit
-from .ukf_layout import DIM_Z, IBG, IBX, IBY, IK, IR, IU, IV
+from .ukf_layout import DIM_Z, IBG, IBX, IBY, IDR, IDU, IK, IR, IU, IV
 
 # model_consts layout
 M_FMAX2, M_FXMAX, M_NEGCA, M_VEPS, M_RW, M_M, M_IZ = range(7)
@@ -41,7 +41,8 @@ T_QU, T_QV, T_QR, T_QBG, T_QBA = 8, 9, 10, 11, 12
 T_SCHEME = 13   # 0 euler, 1 rk2 (Heun), 2 rk4
 T_SCALE = 14    # n + lambda of the Merwe points
 T_MAX_SUBSTEP, T_STIFF_Z, T_MAX_SUBSTEPS = 15, 16, 17
-N_TUNING = 18
+T_DIST, T_DIST_TAU, T_DIST_STD_R, T_DIST_STD_U = 18, 19, 20, 21  # disturbances d_r, d_u (with grip only)
+N_TUNING = 22
 
 COND_OK, COND_RESET, COND_NOT_PD = 0, 1, 2
 
@@ -63,7 +64,9 @@ def tuning_consts(t, n: int) -> np.ndarray:
                      t.force_error, t.torque_error, t.force_error_time,
                      t.q_u, t.q_v, t.q_r, t.q_gyro_bias, t.q_accel_bias,
                      float(SCHEMES[t.scheme]), lam + n,
-                     t.max_substep, t.stiff_z, float(t.max_substeps)], dtype=np.float64)
+                     t.max_substep, t.stiff_z, float(t.max_substeps),
+                     1.0 if (t.dist_enabled and t.grip_enabled) else 0.0, t.dist_tau, t.dist_std_r,
+                     t.dist_std_u], dtype=np.float64)
 
 
 def merwe_weights(n: int, alpha: float, beta: float, kappa: float):
@@ -171,7 +174,7 @@ def process_psd(x, tau, mc, tc, out):
     out[2] = tc[T_QR] + c * ((ey * mzy) ** 2 + (ex * mzx) ** 2) / iz ** 2
 
 
-# ------------------------------------------------------------------ linear algebra (n <= 7)
+# ------------------------------------------------------------------ linear algebra (n <= 9)
 @njit
 def chol_upper(M, scale, U):
     """U (upper, U.T @ U = scale * M) by Cholesky; False (U undefined) if not positive definite or not finite."""
@@ -279,6 +282,11 @@ def predict(x, P, U, tau, dt, nsub, mc, tc, Wm, Wc, sig, Q, Ux):
     grip = tc[T_GRIP] != 0.0
     if grip:
         Q[IK, IK] = tc[T_GRIP_STD] ** 2 * (1.0 - math.exp(-2.0 * dt / tc[T_GRIP_TAU]))
+    dist = tc[T_DIST] != 0.0
+    if dist:
+        a = 1.0 - math.exp(-2.0 * dt / tc[T_DIST_TAU])
+        Q[IDR, IDR] = tc[T_DIST_STD_R] ** 2 * a
+        Q[IDU, IDU] = tc[T_DIST_STD_U] ** 2 * a
     sigma_points(x, U, sig)
     scheme = int(tc[T_SCHEME])
     f = np.empty(3)
@@ -287,12 +295,18 @@ def predict(x, P, U, tau, dt, nsub, mc, tc, Wm, Wc, sig, Q, Ux):
     a3 = np.empty(3)
     a4 = np.empty(3)
     decay = math.exp(-dt / tc[T_GRIP_TAU]) if grip else 1.0
+    decay_d = math.exp(-dt / tc[T_DIST_TAU]) if dist else 1.0
     for i in range(N):
         s = sig[i]
         k = _grip(s[IK], tc) if grip else 1.0
         _integrate_point(s, k, tau, dt, nsub, scheme, mc, f, a1, a2, a3, a4)
         if grip:
             s[IK] = 1.0 + (s[IK] - 1.0) * decay
+        if dist:  # d_r, d_u held over the step: exact for the additive terms of dr, du
+            s[IR] += dt * s[IDR]
+            s[IU] += dt * s[IDU]
+            s[IDR] *= decay_d
+            s[IDU] *= decay_d
     res = np.empty((N, n))
     _ut(sig, Wm, Wc, Q, x, P, res)
     if not chol_upper(P, tc[T_SCALE], Ux):
@@ -306,6 +320,7 @@ def measure(sig, mask, tau, mc, tc, Z):
     """The measurement model on every sigma point, the channels in mask only, into Z (N, m)."""
     N = sig.shape[0]
     grip = tc[T_GRIP] != 0.0
+    dist = tc[T_DIST] != 0.0
     need_acc = mask[1] or mask[2]
     f = np.empty(3)
     w = np.empty(DIM_Z)
@@ -318,6 +333,8 @@ def measure(sig, mask, tau, mc, tc, Z):
             k = _grip(s[IK], tc) if grip else 1.0
             _forces(u, v, r, k, tau, mc, f)
             w[1] = k * (f[0] / mc[M_M]) + s[IBX]
+            if dist:
+                w[1] += s[IDU]
             w[2] = k * (f[1] / mc[M_M]) + s[IBY]
         for j in range(4):
             w[3 + j] = (u - r * mc[M_Y0 + j]) / rw
