@@ -266,6 +266,25 @@ def test_grip_state_is_what_absorbs_the_mismatch(tuning):
     assert math.isnan(run6.est[-1].grip)
 
 
+@pytest.mark.parametrize("plant", [dict(mu=1.0, C_alpha=37.0), dict(m=6.3)], ids=["stiffness-vs-friction", "mass"])
+def test_disturbance_states_absorb_what_one_grip_scale_cannot(tuning, plant):
+    """Cars whose error is not a common tyre-force scale: cornering stiffness off against the friction
+    (front axle linear, rear saturated: wrong by different factors) and a 10 % lighter car (sum Fx / m
+    wrong). The 7-state filter (grip only) holds beta off in the steady drift; d_r and d_u take it up."""
+    p_true = SIM.with_(**plant)
+    run7 = _drift_run(tuning.with_(dist_enabled=False), p_true=p_true)
+    run9 = _drift_run(tuning, p_true=p_true)
+    steady = run9.t > run9.t[-1] - 3.0  # the last 3 s: the drift has settled
+    assert abs(math.degrees(run9.beta_true[-1])) > 10.0    # it really drifts
+    e7 = rms(run7.beta_err_deg()[steady])
+    e9 = rms(run9.beta_err_deg()[steady])
+    print(f"{plant}: steady beta RMSE grip only {e7:.3f} deg, with the disturbances {e9:.3f} deg")
+    # measured: stiffness 0.56 -> 0.32 deg, mass 1.07 -> 0.64 deg (in closed loop, BENCHMARKS.md 10: the
+    # three stiffness and three mass cells the 7-state filter missed are all met)
+    assert e9 < 0.7 * e7
+    assert e9 < 0.7
+
+
 def test_dropped_imu_frames_do_not_diverge(tuning):
     rng = np.random.default_rng(4)
     lost = rng.random(1600) < 0.2                       # 20 % of IMU frames NaN ...
@@ -421,7 +440,8 @@ def test_batched_matches_filterpy_per_point(tuning):
         # computed from the 9 m^2/s^2 prior of u): ~4e-9 at worst, not growing
         np.testing.assert_allclose(a.x, b.x, rtol=0, atol=1e-7)
         np.testing.assert_allclose(a.P, b.P, rtol=0, atol=1e-8)
-    assert np.max(np.abs(a.x - b.x)) < 1e-9
+    # relative to the state's size: d_r is ~1.7 rad/s^2 here and carries the same relative round-off
+    assert np.max(np.abs(a.x - b.x) / np.maximum(1.0, np.abs(a.x))) < 1e-9
 
 
 @pytest.mark.parametrize("scheme,grip", [("euler", True), ("rk4", True), ("rk2", False)])

@@ -48,7 +48,7 @@ def test_design_is_stable_and_the_mirror_is_the_mirrored_design(name):
     assert len(holds) == (2 if name == "figure-eight" else 1)
     d = holds[0]
     assert np.array(d.K).shape == (4, 10)
-    assert 1.5 < d.decay < 10.0  # the design model's slowest mode decays at ~2 /s
+    assert 1.2 < d.decay < 10.0  # the design model's slowest mode decays at ~1.4-1.5 /s (s_beta_deg 0.3)
     A, B = rh.linearise(SIM, d.u, d.beta, d.r, d.tau_star)
     assert np.max(np.abs(rh._f(SIM, np.array([d.u, d.beta, d.r]), np.array(d.tau_star)))) < 1e-5  # an equilibrium
     assert np.max(np.real(np.linalg.eigvals(A))) > 1.0  # open loop unstable, as the findings say
@@ -107,6 +107,39 @@ def test_no_handover_far_from_the_reference_while_beta_still_moves():
     b0 = s.beta_ref
     s, _ = rh.step(RP, CP, ds, s, _meas(seg, db_deg=4.0), DT)
     assert abs(abs(s.beta_ref - b0) - math.radians(RP.ramp_deg_s) * DT) < 1e-12  # ramping towards beta*
+
+
+def test_a_capture_that_does_not_slide_gets_one_more_pulse_once():
+    """More grip than the profile: the pulse ends at switch_r with beta a third of beta*, the paper's hold
+    sits in a grip turn. At kick_after_s the pulse's differential torque comes back (slew-limited, no
+    handover meanwhile) for at most kick_max_s, once per hold; a capture that slides never gets it."""
+    plan = _plan("circle")
+    ds = rh.design_plan(plan, SIM, RP, DT)
+    s0, seg = _at_hold(plan)
+    s0 = replace(s0, grip_checked=True)
+    stuck = _meas(seg, db_deg=-0.7 * math.degrees(seg.beta), dr=-1.0)   # beta = 0.3 beta*, r 1.8
+    s, kicked_at, taus = s0, None, []
+    for k in range(int(2.0 / DT)):
+        s, tau = rh.step(RP, CP, ds, s, stuck, DT)
+        taus.append(tau)
+        if any("pulsing again" in t for _, t in s.events):
+            assert kicked_at is None, "a second kick in the same hold"
+            kicked_at = k * DT
+        assert s.mode == "paper"
+    assert kicked_at == pytest.approx(RP.kick_after_s, abs=2 * DT)
+    d = math.copysign(CP.pulse.diff, seg.r)
+    i_end = int(round((RP.kick_after_s + RP.kick_max_s) / DT)) - 2  # the kick's last period
+    pulse = (-d, d, -d, d)
+    before = taus[int(round(RP.kick_after_s / DT)) - 3]
+    assert max(abs(a - b) for a, b in zip(before, pulse)) > 0.05          # the paper's hold command
+    assert max(abs(a - b) for a, b in zip(taus[i_end], pulse)) < 1e-9      # the pulse's, reached at the slew limit
+    assert max(abs(a - b) for a, b in zip(taus[i_end + 40], pulse)) > 0.02  # and the hold's again after it
+    assert s.kick_t == math.inf
+    # a healthy capture (beta at 80 % of beta* and moving in) is never kicked
+    s = s0
+    for k in range(int(1.0 / DT)):
+        s, _ = rh.step(RP, CP, ds, s, _meas(seg, db_deg=-0.2 * math.degrees(seg.beta)), DT)
+        assert not any("pulsing again" in t for _, t in s.events)
 
 
 @pytest.mark.parametrize("how", ["estimator-off", "huge-std"])

@@ -59,7 +59,7 @@ class RobustParams:
 
     # LQ weights, as the size of each quantity that costs one unit (Bryson's rule)
     s_u: float = 0.02            # m/s
-    s_beta_deg: float = 0.5      # deg
+    s_beta_deg: float = 0.3      # deg
     s_r: float = 0.03            # rad/s
     s_tau: float = 0.3           # N m, deviation of the command from the feedforward
     s_zu: float = 0.01           # m, integral of the speed error
@@ -91,6 +91,13 @@ class RobustParams:
     r_min: float = 1.0           # rad/s: nor below this
     grip_check_s: float = 0.10   # this long into the capture, ask the grip table with the UKF's grip k ...
     grip_margin: float = 0.03    # ... and move r only if the drift is infeasible even at grip k + this
+    # a capture that does not slide: on a car with more grip than the profile the pulse turns the car
+    # (|r| reaches switch_r) before the rear lets go, and the paper's hold then sits in a grip turn at a
+    # fraction of the reference beta; the pulse's torques once more, until beta builds
+    kick_after_s: float = 0.4    # this long into the hold (a healthy capture is at ~85 % of beta* by 0.25 s) ...
+    kick_frac: float = 0.5       # ... with |beta_est| below this fraction of |beta*|: pulse again,
+    kick_max_s: float = 0.6      # for at most this long, once per hold,
+    kick_r_max: float = 3.5      # rad/s, and never with |r| above this
     # learning across holds
     learn: bool = True
 
@@ -212,6 +219,7 @@ class RobustState:
     grip_checked: bool = False
     r_floor: float = math.nan         # lowest |r| the governor may fly in this hold
     aborts: int = 0                   # times the LQ law let go in this hold
+    kick_t: float = math.nan          # time spent re-pulsing in this hold (NaN: not yet)
     t_abort: float = -math.inf        # t_seg when it last did
     events: tuple[tuple[str, str], ...] = ()  # (level, text) raised by this step
     warned_fallback: bool = False
@@ -337,6 +345,32 @@ def _grip_check(rp: RobustParams, d: HoldDesign, s: RobustState, seg: ctl.Segmen
     return replace(s, plan=_with_segment(s.plan, s.inner.seg, r=r_new), infeasible=True, events=s.events + (ev,))
 
 
+def _kicking(rp: RobustParams, s: RobustState, seg: ctl.Segment, m: ctl.Measurement) -> bool:
+    """The capture has not slid: |beta| still below kick_frac of the reference, |r| below kick_r_max."""
+    return (math.isfinite(m.beta) and abs(m.beta) < rp.kick_frac * abs(seg.beta) and abs(m.r) < rp.kick_r_max
+            and seg.beta * seg.r < 0)  # a drift: beta opposite to r
+
+
+def _kick(rp: RobustParams, cp: ctl.ControllerParams, s: RobustState, seg: ctl.Segment, m: ctl.Measurement,
+          tau: Vec4, tau_prev: Vec4, dt: float) -> tuple[RobustState, Vec4, bool]:
+    """The pulse's command instead of the paper hold's while the capture has not slid (once per hold, decided
+    at kick_after_s). Returns (state, command, kicking)."""
+    t = s.inner.t_seg
+    if rp.kick_max_s <= 0 or t < rp.kick_after_s or s.kick_t == math.inf:
+        return s, tau, False
+    if not _kicking(rp, s, seg, m) or (not math.isnan(s.kick_t) and s.kick_t >= rp.kick_max_s):
+        return replace(s, kick_t=math.inf), tau, False   # slid (or never needed it): done for this hold
+    pl = seg.pulse or cp.pulse
+    d = math.copysign(pl.diff, seg.r)
+    tau_k = ctl.limit(cp, tau_prev, (pl.common - d, pl.common + d, pl.common - d, pl.common + d), dt)
+    events = s.events
+    if math.isnan(s.kick_t):
+        events += (("info", f"capture has not slid (beta {math.degrees(m.beta):.1f} deg, {t:.2f} s into the "
+                            f"hold): pulsing again"),)
+    inner = replace(s.inner, tau_c=tau_k, z_u=0.0, z_r=0.0)
+    return replace(s, inner=inner, kick_t=(0.0 if math.isnan(s.kick_t) else s.kick_t) + dt, events=events), tau_k, True
+
+
 def step(rp: RobustParams, cp: ctl.ControllerParams, designs: Sequence[Optional[HoldDesign]], s: RobustState,
          m: ctl.Measurement, dt: float, grip: float = math.nan) -> tuple[RobustState, Vec4]:
     """One control period of the robust controller: (new state, tau_cmd). grip: the UKF's grip scale k."""
@@ -344,11 +378,13 @@ def step(rp: RobustParams, cp: ctl.ControllerParams, designs: Sequence[Optional[
     plan = s.plan
     if s.mode != "lq":
         k0 = s.inner.seg
+        tau_prev = s.inner.tau_c
         inner, tau = ctl.step(cp, plan, s.inner, m, dt)
         s = replace(s, inner=inner)
         if inner.seg != k0:  # a new segment: the capture starts again
             s = replace(s, mode="paper", z=(0.0, 0.0, 0.0), sat_t=0.0, infeasible=False, beta_prev=math.nan,
-                        beta_rate=0.0, grip_checked=False, aborts=0, t_abort=-math.inf, r_floor=math.nan)
+                        beta_rate=0.0, grip_checked=False, aborts=0, t_abort=-math.inf, r_floor=math.nan,
+                        kick_t=math.nan)
         if inner.done or plan.segments[inner.seg].kind != "hold" or designs[inner.seg] is None:
             return s, tau
         seg = plan.segments[inner.seg]
@@ -361,6 +397,9 @@ def step(rp: RobustParams, cp: ctl.ControllerParams, designs: Sequence[Optional[
             return s, tau
         if s.mode == "fallback":
             return s, tau   # for the rest of this hold
+        s, tau, kicking = _kick(rp, cp, s, seg, m, tau, tau_prev, dt)
+        if kicking:
+            return s, tau   # no handover while the pulse is on
         rate = s.beta_rate
         if math.isfinite(s.beta_prev):
             a = min(1.0, dt / rp.rate_tau_s)
@@ -389,7 +428,8 @@ def step(rp: RobustParams, cp: ctl.ControllerParams, designs: Sequence[Optional[
         e_last = (m.u - plan.segments[k0].u, _wrap(m.beta - plan.segments[k0].beta), m.r - plan.segments[k0].r)
         s = _learn(rp, replace(s, inner=inner), k0, e_last) if rp.learn else replace(s, inner=inner)
         s = replace(s, mode="paper", z=(0.0, 0.0, 0.0), sat_t=0.0, infeasible=False, beta_prev=math.nan,
-                    beta_rate=0.0, grip_checked=False, aborts=0, t_abort=-math.inf, r_floor=math.nan)
+                    beta_rate=0.0, grip_checked=False, aborts=0, t_abort=-math.inf, r_floor=math.nan,
+                        kick_t=math.nan)
         # the next segment's first period runs the paper's law (pulse / stop) from the current command
         inner, tau = ctl.step(cp, s.plan, inner, m, dt)
         return replace(s, inner=inner), tau
