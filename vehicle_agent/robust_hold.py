@@ -63,7 +63,7 @@ class RobustParams:
     s_r: float = 0.03            # rad/s
     s_tau: float = 0.3           # N m, deviation of the command from the feedforward
     s_zu: float = 0.01           # m, integral of the speed error
-    s_zbeta_deg: float = 0.2     # deg s
+    s_zbeta_deg: float = 0.3     # deg s
     s_zr: float = 0.01           # rad
     s_rate: float = 1.4          # N m/s, command rate
     # handover from the paper's hold
