@@ -48,7 +48,16 @@ def test_design_is_stable_and_the_mirror_is_the_mirrored_design(name):
     assert len(holds) == (2 if name == "figure-eight" else 1)
     d = holds[0]
     assert np.array(d.K).shape == (4, 10)
-    assert 1.2 < d.decay < 10.0  # the design model's slowest mode decays at ~1.4-1.5 /s (s_beta_deg 0.3)
+    assert 0.8 < d.decay < 10.0  # the slowest mode decays at ~1 /s (s_beta_deg 0.3, s_zbeta_deg 0.3)
+    # the ladder: the same drift at smaller |r|, each rung an equilibrium of the nominal model with its own gain
+    assert [round(abs(r), 2) for r, _, _ in d.ladder] == [2.7, 2.6, 2.5, 2.4, 2.3, 2.2]
+    for r, tau, K in d.ladder:
+        assert np.max(np.abs(rh._f(SIM, np.array([d.u, d.beta, r]), np.array(tau)))) < 1e-5
+        assert np.array(K).shape == (4, 10)
+    tau_mid, K_mid = d.at(math.copysign(2.65, d.r))
+    (r0, t0, k0), (r1, t1, k1) = d.ladder[0], d.ladder[1]
+    assert np.allclose(tau_mid, 0.5 * (np.array(t0) + np.array(t1)))
+    assert d.gain(d.r) == d.K and d.gain(r0) == k0
     A, B = rh.linearise(SIM, d.u, d.beta, d.r, d.tau_star)
     assert np.max(np.abs(rh._f(SIM, np.array([d.u, d.beta, d.r]), np.array(d.tau_star)))) < 1e-5  # an equilibrium
     assert np.max(np.real(np.linalg.eigvals(A))) > 1.0  # open loop unstable, as the findings say
@@ -56,6 +65,7 @@ def test_design_is_stable_and_the_mirror_is_the_mirrored_design(name):
         direct = rh.design(SIM, d.u, -d.beta, -d.r, eq.mirror_tau(d.tau_star), RP, DT)
         assert np.allclose(holds[1].K, direct.K, atol=1e-6 * np.max(np.abs(direct.K)))
         assert holds[1].tau_star == eq.mirror_tau(d.tau_star) and holds[1].r == -d.r
+        assert [r for r, _, _ in holds[1].ladder] == [-r for r, _, _ in d.ladder]
 
 
 # ----------------------------------------------------------------- the law, step by step

@@ -37,6 +37,7 @@ and the command; events come back in the state, the loop publishes them.
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field, fields, replace
 from typing import Optional, Sequence
@@ -44,6 +45,7 @@ from typing import Optional, Sequence
 import numpy as np
 
 from . import controller as ctl
+from . import equilibrium
 from .equilibrium import mirror_tau
 from .feasible import R_MARGIN, edge_at, grip_table
 from .model import body_accel
@@ -113,9 +115,30 @@ class HoldDesign:
     K: tuple[tuple[float, ...], ...]
     decay: float  # slowest closed-loop decay rate of the design model [1/s]
     grip: tuple[tuple[float, float], ...] = ()  # feasible.grip_table: (grip k, largest feasible |r|)
+    # the same drift at smaller |r| (LADDER_STEP apart, down to governor_max_drop): (r, tau*, K) on the
+    # nominal model, so a moved reference flies with its own feedforward and gain, not the 2.8 rad/s ones
+    ladder: tuple[tuple[float, Vec4, tuple[tuple[float, ...], ...]], ...] = ()
 
-    def mirrored(self, K) -> "HoldDesign":
-        return replace(self, beta=-self.beta, r=-self.r, tau_star=mirror_tau(self.tau_star), K=K)
+    def mirrored(self, K, ladder=()) -> "HoldDesign":
+        return replace(self, beta=-self.beta, r=-self.r, tau_star=mirror_tau(self.tau_star), K=K, ladder=ladder)
+
+    def gain(self, r: float) -> tuple[tuple[float, ...], ...]:
+        """K for the hold at yaw rate r (the design's own unless the reference was moved)."""
+        return self.K if abs(r - self.r) < 1e-9 else self.at(r)[1]
+
+    def at(self, r: float) -> tuple[Vec4, tuple[tuple[float, ...], ...]]:
+        """(tau*, K) for the drift at yaw rate r: tau* interpolated between the rungs around |r|, K of the
+        nearest rung (the design's own at r)."""
+        rungs = ((self.r, self.tau_star, self.K),) + self.ladder
+        a = abs(r)
+        for (r0, t0, k0), (r1, t1, k1) in zip(rungs, rungs[1:]):
+            if abs(r1) - 1e-9 <= a <= abs(r0) + 1e-9:
+                w = (abs(r0) - a) / (abs(r0) - abs(r1))
+                tau = tuple((1 - w) * x + w * y for x, y in zip(t0, t1))
+                return tau, (k0 if w < 0.5 else k1)
+        if a >= abs(self.r):
+            return self.tau_star, self.K
+        return rungs[-1][1], rungs[-1][2]   # below the ladder: its last rung
 
 
 # ------------------------------------------------------------------ design (start-up only)
@@ -168,6 +191,30 @@ def design(p: VehicleParams, u: float, beta: float, r: float, tau: Sequence[floa
                       decay)
 
 
+LADDER_STEP = 0.1  # rad/s between the ladder's rungs (tau* is interpolated between them)
+
+
+@functools.lru_cache(maxsize=32)
+def _ladder(p: VehicleParams, u: float, beta: float, r: float, tau_star: Vec4, rp: RobustParams, dt: float):
+    """The ladder of a hold (start-up only; cached: every run of a process with the same profile shares it)."""
+    sign, rungs, warm = math.copysign(1.0, r), [], tau_star
+    lo = max(rp.r_min, abs(r) - rp.governor_max_drop)
+    k = 1
+    while abs(r) - k * LADDER_STEP >= lo - 1e-9:
+        rk = sign * (abs(r) - k * LADDER_STEP)
+        try:
+            e = equilibrium.solve(u, beta, rk, p, warm=warm)
+        except equilibrium.InfeasibleEquilibrium:
+            break
+        rungs.append((rk, tuple(e.tau), design(p, u, beta, rk, tuple(e.tau), rp, dt).K))
+        warm, k = e.tau, k + 1
+    return tuple(rungs)
+
+
+def _mirror_ladder(ladder):
+    return tuple((-r, mirror_tau(t), _mirror_gain(K)) for r, t, K in ladder)
+
+
 def design_plan(plan: ctl.Plan, p: VehicleParams, rp: RobustParams, dt: float) -> tuple[Optional[HoldDesign], ...]:
     """One design per hold segment (None elsewhere); a mirrored hold reuses the mirrored design."""
     out: list[Optional[HoldDesign]] = []
@@ -178,10 +225,11 @@ def design_plan(plan: ctl.Plan, p: VehicleParams, rp: RobustParams, dt: float) -
             continue
         if first is not None and abs(seg.u - first.u) < 1e-12 and abs(seg.beta + first.beta) < 1e-12 \
                 and abs(seg.r + first.r) < 1e-12:
-            out.append(first.mirrored(_mirror_gain(first.K)))
+            out.append(first.mirrored(_mirror_gain(first.K), _mirror_ladder(first.ladder)))
             continue
         d = replace(design(p, seg.u, seg.beta, seg.r, seg.tau_star, rp, dt),
-                    grip=grip_table(seg.u, seg.beta, seg.r, p))
+                    grip=grip_table(seg.u, seg.beta, seg.r, p),
+                    ladder=_ladder(p, seg.u, seg.beta, seg.r, tuple(seg.tau_star), rp, dt))
         first = first or d
         out.append(d)
     return tuple(out)
@@ -251,7 +299,7 @@ def _fmt(u: float, beta: float, r: float) -> str:
 
 def _handover(rp: RobustParams, d: HoldDesign, s: RobustState, m: ctl.Measurement, seg: ctl.Segment) -> RobustState:
     """Paper hold -> LQ law, bumpless: the command carries on; the integrators take the torque offset."""
-    K = np.array(d.K)
+    K = np.array(d.gain(seg.r))
     dtau = np.array(s.inner.tau_c) - np.array(seg.tau_star)
     z = np.linalg.lstsq(K[:, 7:10], -(K[:, 3:7] @ dtau), rcond=None)[0]
     return replace(s, mode="lq", z=tuple(float(x) for x in z), beta_ref=m.beta, sat_t=0.0,
@@ -267,7 +315,7 @@ def _lq_raw(rp: RobustParams, cp: ctl.ControllerParams, d: HoldDesign, seg: ctl.
     e = (m.u - seg.u, _wrap(m.beta - b_ref), m.r - seg.r)
     tc = s.inner.tau_c
     xi = (*e, *(tc[i] - seg.tau_star[i] for i in range(4)), *s.z)
-    w = [-sum(k * x for k, x in zip(row, xi)) for row in d.K]
+    w = [-sum(k * x for k, x in zip(row, xi)) for row in d.gain(seg.r)]
     raw = tuple(tc[i] + w[i] * dt for i in range(4))
     zb = (rp.s_zu / rp.s_zbeta_deg * rp.z_max_deg, math.radians(rp.z_max_deg),
           rp.s_zr / rp.s_zbeta_deg * rp.z_max_deg)
@@ -275,8 +323,8 @@ def _lq_raw(rp: RobustParams, cp: ctl.ControllerParams, d: HoldDesign, seg: ctl.
     return raw, z, b_ref, e
 
 
-def _governor(rp: RobustParams, cp: ctl.ControllerParams, s: RobustState, seg: ctl.Segment, e, tau_c,
-              dt: float) -> RobustState:
+def _governor(rp: RobustParams, cp: ctl.ControllerParams, d: HoldDesign, s: RobustState, seg: ctl.Segment, e,
+              tau_c, dt: float) -> RobustState:
     """Saturation with the error persisting: the drift does not exist here; move |r_ref| towards zero."""
     sat = any(abs(t) >= cp.tau_max - 1e-6 for t in tau_c)
     err = abs(e[1]) > math.radians(rp.sat_err_deg) or abs(e[2]) > 0.05
@@ -295,7 +343,8 @@ def _governor(rp: RobustParams, cp: ctl.ControllerParams, s: RobustState, seg: c
         events += (("warn", f"commanded drift {_fmt(seg.u, seg.beta, seg.r)} is not feasible on this car "
                             f"(torque at its limit for {sat_t:.1f} s with the error there): flying the nearest "
                             f"feasible drift, same u and beta, smaller |r|"),)
-    return replace(s, plan=_with_segment(s.plan, s.inner.seg, r=r_new), infeasible=True, events=events)
+    return replace(s, plan=_with_segment(s.plan, s.inner.seg, r=r_new, tau_star=d.at(r_new)[0]), infeasible=True,
+                   events=events)
 
 
 def _with_segment(plan: ctl.Plan, k: int, **kw) -> ctl.Plan:
@@ -342,7 +391,8 @@ def _grip_check(rp: RobustParams, d: HoldDesign, s: RobustState, seg: ctl.Segmen
     r_new = math.copysign(max(rp.r_min, edge_at(d.grip, grip) - R_MARGIN), seg.r)
     ev = ("warn", f"commanded drift {_fmt(seg.u, seg.beta, seg.r)} is not feasible at the estimated grip "
                   f"{grip:.2f}: flying the nearest feasible drift, r {r_new:.2f} rad/s (same u and beta)")
-    return replace(s, plan=_with_segment(s.plan, s.inner.seg, r=r_new), infeasible=True, events=s.events + (ev,))
+    return replace(s, plan=_with_segment(s.plan, s.inner.seg, r=r_new, tau_star=d.at(r_new)[0]), infeasible=True,
+                   events=s.events + (ev,))
 
 
 def _kicking(rp: RobustParams, s: RobustState, seg: ctl.Segment, m: ctl.Measurement) -> bool:
@@ -451,7 +501,7 @@ def step(rp: RobustParams, cp: ctl.ControllerParams, designs: Sequence[Optional[
     tau = ctl.limit(cp, inner.tau_c, raw, dt)
     inner = replace(inner, t_seg=inner.t_seg + dt, tau_c=tau, u_prev=m.u, r_prev=m.r)
     s = replace(s, inner=inner, z=z, beta_ref=b_ref)
-    s = _governor(rp, cp, s, seg, e, tau, dt)
+    s = _governor(rp, cp, d, s, seg, e, tau, dt)
     return s, tau
 
 
