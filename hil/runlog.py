@@ -76,7 +76,7 @@ class RunLog:
         if self._frames:
             self._flush_frames()
         # = self.w.write_message(topic, m, m.t_ns), one call less
-        self.w.write_encoded(topic, m.schema_name, m.encode(), m.t_ns, m.seq, type(m)._full_schema)
+        self.w.write_encoded(topic, m.schema_name, m.encode(), m.t_ns, m.seq, type(m).schema_json)
 
     def telemetry(self, m: msg.Message) -> None:
         self.put(self._telemetry_key(m.stream), m)
@@ -85,7 +85,7 @@ class RunLog:
         """telemetry(cls(...)) for the bytes cls.json_bytes(...) gave (t_ns and seq: the message's own)."""
         if self._frames:
             self._flush_frames()
-        self.w.write_encoded(self._telemetry_key(cls.stream), cls.schema_name, data, t_ns, seq, cls._full_schema)
+        self.w.write_encoded(self._telemetry_key(cls.stream), cls.schema_name, data, t_ns, seq, cls.schema_json)
 
     def _telemetry_key(self, stream: Optional[str]) -> str:
         k = self._k_telemetry.get(stream)  # type: ignore[arg-type]
@@ -103,7 +103,7 @@ class RunLog:
         # array, an iterable) takes the checked path, which turns it into the same list
         data = msg.HilTruth.json_bytes(t_ns, seq, X, Y, psi, u, v, x[5], math.atan2(v, u), x[6:10], tau_cmd)
         w = self.w
-        w.write_encoded(self.k_truth, "drift.HilTruth", data, t_ns, seq, msg.HilTruth._full_schema)
+        w.write_encoded(self.k_truth, "drift.HilTruth", data, t_ns, seq, msg.HilTruth.schema_json)
         w.write_encoded(self.k_pose, "foxglove.PoseInFrame", msg.pose_in_frame_json(t_ns, X, Y, psi), t_ns)
 
     def can_frame(self, t_ns: int, aid: int, data: bytes, direction: str, err: bool = False) -> None:

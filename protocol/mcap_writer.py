@@ -22,7 +22,6 @@ from protocol import messages as _messages
 from .mcap_errors import McapLogError
 
 _MESSAGE_OVERHEAD = 9 + 2 + 4 + 8 + 8  # record header + channel, sequence, log/publish time
-_ENC = json.JSONEncoder(ensure_ascii=True, allow_nan=False, separators=(",", ":"), check_circular=False)
 
 
 _MESSAGE_HEAD = struct.Struct("<BQHIQQ")  # opcode, record length, channel, sequence, log time, publish time
@@ -176,7 +175,7 @@ class McapLogWriter:
             data = message.encode()
         elif isinstance(message, dict):
             try:
-                data = _messages._dumps_ascii(message)  # = _ENC.encode(message).encode("ascii")
+                data = _messages.dumps(message)
             except (TypeError, ValueError) as e:
                 raise McapLogError(f"{topic}: message is not JSON-encodable: {e}") from None
         elif isinstance(message, str):
@@ -300,9 +299,9 @@ class McapLogWriter:
                       publish_time_ns: Optional[int] = None) -> None:
         """write() for a protocol Message: schema name and schema from its class."""
         if publish_time_ns is None and isinstance(msg, _messages.Message):
-            self.write_encoded(topic, msg.schema_name, msg.encode(), log_time_ns, msg.seq, type(msg)._full_schema)
+            self.write_encoded(topic, msg.schema_name, msg.encode(), log_time_ns, msg.seq, type(msg).schema_json)
         else:
-            self.write(topic, msg.schema_name, type(msg)._full_schema, msg, log_time_ns, publish_time_ns,
+            self.write(topic, msg.schema_name, type(msg).schema_json, msg, log_time_ns, publish_time_ns,
                        sequence=msg.seq)
 
     def flush(self) -> None:

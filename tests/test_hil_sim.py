@@ -94,7 +94,7 @@ class _PlainRunLog:
         self.t_s = t_ns * 1e-9
         m = msg.HilTruth(t_ns=t_ns, seq=self.seq(self.k_truth), X=x[0], Y=x[1], psi=x[2], u=x[3], v=x[4], r=x[5],
                          beta=math.atan2(x[4], x[3]), tau=list(x[6:10]), tau_cmd=list(tau_cmd))
-        self.w.write(self.k_truth, m.schema_name, type(m)._full_schema, m.to_dict(), t_ns, sequence=m.seq)
+        self.w.write(self.k_truth, m.schema_name, type(m).schema_json, m.to_dict(), t_ns, sequence=m.seq)
         self.w.write(self.k_pose, "foxglove.PoseInFrame", None, msg.pose_in_frame(t_ns, x[0], x[1], x[2]), t_ns)
 
     def can_frame(self, t_ns, aid, data, direction, err=False):

@@ -357,7 +357,7 @@ def test_fast_write_paths_give_the_bytes_of_the_plain_mcap_api(tmp_path, monkeyp
             msg = SAMPLES[name]
             topic = _topic_for(msg)
             if not fast:  # the reference: one plain write() per record
-                w.write(topic, name, type(msg)._full_schema if kind == "message" else None, msg.encode(), t,
+                w.write(topic, name, type(msg).schema_json if kind == "message" else None, msg.encode(), t,
                         sequence=msg.seq if kind == "message" else i)
                 continue
             if kind != "batch" and batch:

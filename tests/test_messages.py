@@ -1,8 +1,10 @@
 """Key expressions, message encoding/decoding and JSON Schemas (protocol.keys, protocol.messages)."""
 import json
 import math
+import re
 
 import jsonschema
+import msgspec
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -130,7 +132,7 @@ def test_round_trip_every_type(name):
     back = m.decode(name, payload)
     assert back == msg and type(back) is type(msg)
     # stable field order = dataclass order, and the same bytes every time
-    assert list(json.loads(payload)) == [k for k in type(msg)._fields if k in json.loads(payload)]
+    assert list(json.loads(payload)) == [k for k in type(msg).__struct_fields__ if k in json.loads(payload)]
     assert msg.encode() == payload == m.encode(back)
     # every spelling of the type resolves
     cls = type(msg)
@@ -152,8 +154,11 @@ def test_decode_by_key_for_non_telemetry():
 
 
 def test_exact_wire_form_of_a_small_message():
-    msg = m.TorqueCmd(t_ns=5, seq=1, tau=[0.1, -0.2, 0.0, 1])
-    assert msg.encode() == b'{"t_ns":5,"seq":1,"tau":[0.1,-0.2,0.0,1.0]}'
+    msg = m.TorqueCmd(t_ns=5, seq=1, tau=[0.1, -0.2, 0.0, 1, 1e16, 1e-7][:4])
+    assert msg.encode() == b'{"t_ns":5,"seq":1,"tau":[0.1,-0.2,0.0,1]}'  # an int given stays an int on the wire
+    assert m.decode("torque_cmd", msg.encode()).tau == [0.1, -0.2, 0.0, 1.0]  # and reads back as a float
+    small = m.TorqueCmd(t_ns=5, seq=1, tau=[1e16, 1e-7, -0.0, 5e-324])
+    assert small.encode() == b'{"t_ns":5,"seq":1,"tau":[1e16,1e-7,-0.0,5e-324]}'  # msgspec's shortest form
     fr = m.CanFrame(t_ns=1, seq=2, id=0x7FF, dlc=2, data=b"\x01\xab", dir="rx", err=False)
     assert fr.encode() == b'{"t_ns":1,"seq":2,"id":2047,"dlc":2,"data":"01ab","dir":"rx"}'
     assert m.decode("frames", fr.encode()).payload == b"\x01\xab"
@@ -177,7 +182,7 @@ def test_numpy_inputs_encode_like_python_values():
     assert a.encode() == b.encode()
     f32 = m.TorqueCmd(t_ns=5, seq=1, tau=np.array([0.5, 0.25, 0, 1], dtype=np.float32))
     assert json.loads(f32.encode())["tau"] == [0.5, 0.25, 0.0, 1.0]
-    d = json.loads(_state(ref=(np.float64(0), 0, 0), u=np.float32(1.5)).encode())
+    d = json.loads(_state(ref=m.Ref(np.float64(0), 0, 0), u=np.float32(1.5)).encode())
     assert d["ref"] == {"u": 0.0, "beta": 0.0, "r": 0.0} and d["u"] == 1.5
     fb = m.Feedback(t_ns=1, seq=1, tau_meas=(0, 0, 0, 0), wheel_speed=np.zeros(4),
                     axis_state=np.array([8, 8, 8, 8]), axis_error=[0, 0, 0, 0])
@@ -231,14 +236,33 @@ def test_error_reasons_name_the_field():
         m.TorqueCmd(t_ns=1, seq=1, tau=[0.0, math.nan, 0.0, 0.0]).encode()
     with pytest.raises(MessageError, match=r"drift\.State\.ref\.u: non-finite"):
         _state(ref=m.Ref(math.nan, 0.0, 0.0)).encode()
-    with pytest.raises(MessageError, match=r"drift\.State\.phase: 'drift' is not one of idle\|"):
-        _state(phase="drift").encode()
-    with pytest.raises(MessageError, match=r"drift\.Feedback\.axis_state: expected 4 elements, got 3"):
-        m.Feedback(t_ns=1, seq=1, tau_meas=[0] * 4, wheel_speed=[0] * 4, axis_state=[1, 2, 3],
-                   axis_error=[0] * 4).encode()
-    with pytest.raises(MessageError, match=r"drift\.CanStats\.rx_errors\['crc'\]: -1 is below the minimum 0"):
-        m.CanStats(t_ns=1, seq=1, rx_frames=0, tx_frames=0, rx_errors={"crc": -1}, error_frames=0,
-                   bus_load=0.0, age_ms=[]).encode()
+    with pytest.raises(MessageError, match=r"drift\.State\.beta_est: non-finite float inf$"):
+        _state(beta_est=math.inf).encode()
+    with pytest.raises(MessageError, match=r"drift\.CanStats\.age_ms\[2\]: non-finite float -inf$"):
+        m.CanStats(t_ns=1, seq=1, rx_frames=0, tx_frames=0, rx_errors={}, error_frames=0, bus_load=0.0,
+                   age_ms=[None, math.nan, -math.inf]).encode()
+    with pytest.raises(MessageError, match=r"drift\.Safety\.reason: None in a non-nullable field"):
+        m.Safety(t_ns=1, seq=1, state="armed", reason=None, event=None).encode()
+    with pytest.raises(MessageError, match=r"drift\.Command\.args\['k'\]\[1\]: non-finite"):
+        m.Command(t_ns=1, seq=1, verb="set-params", args={"k": [1.0, math.inf]}).encode()
+    # types, bounds, enums and lengths are checked on decode, by msgspec, and named by the path
+    d = json.loads(_state(phase="hold").encode())
+    with pytest.raises(MessageError, match=r"drift\.State\.phase: Invalid enum value 'drift'"):
+        m.State.decode(json.dumps({**d, "phase": "drift"}))
+    with pytest.raises(MessageError, match=r"drift\.Feedback\.axis_state: Expected `array` of length >= 4"):
+        m.Feedback.decode(b'{"t_ns":1,"seq":1,"tau_meas":[0,0,0,0],"wheel_speed":[0,0,0,0],"axis_state":[1,2,3],'
+                          b'"axis_error":[0,0,0,0]}')
+    with pytest.raises(MessageError, match=r"drift\.CanStats\.rx_errors\[\.\.\.\]: Expected `int` >= 0"):
+        m.CanStats.from_dict({"t_ns": 1, "seq": 1, "rx_frames": 0, "tx_frames": 0, "rx_errors": {"crc": -1},
+                              "error_frames": 0, "bus_load": 0.0, "age_ms": []})
+
+
+def test_null_text_in_strings_is_not_a_false_alarm():
+    """The non-finite check starts only when "null" is in the bytes; a string saying null passes it."""
+    ev = m.Event(t_ns=1, seq=1, level="info", source="null", text='{"x": null}')
+    assert m.decode("event", ev.encode()) == ev
+    s = _state(beta_est=math.nan, u=None, safety_state="null")
+    assert json.loads(s.encode())["beta_est"] is None and json.loads(s.encode())["safety_state"] == "null"
 
 
 # --- garbage --------------------------------------------------------------
@@ -260,40 +284,40 @@ _DROP = object()
 
 
 @pytest.mark.parametrize("stream,payload,reason", [
-    ("torque_cmd", b"\xff\xfe{", "not valid UTF-8"),
+    ("torque_cmd", b"\xff\xfe{", "not JSON"),
     ("torque_cmd", b"hello", "not JSON"),
     ("torque_cmd", b"", "not JSON"),
     ("torque_cmd", b'{"t_ns":1,', "not JSON"),
-    ("torque_cmd", b'{"t_ns":1} trailing', "not JSON"),
-    ("torque_cmd", b"[1,2,3]", "expected a JSON object, got array"),
-    ("torque_cmd", b"null", "expected a JSON object, got null"),
-    ("torque_cmd", _with(GOOD_TC, tau=_DROP), "tau: missing required field"),
-    ("torque_cmd", _with(GOOD_TC, t_ns="1"), "t_ns: expected integer, got string"),
-    ("torque_cmd", _with(GOOD_TC, t_ns=1.0), "t_ns: expected integer, got number"),
-    ("torque_cmd", _with(GOOD_TC, t_ns=-1), "t_ns: -1 is below the minimum 0"),
-    ("torque_cmd", _with(GOOD_TC, seq=True), "seq: expected integer, got boolean"),
-    ("torque_cmd", _with(GOOD_TC, tau=[0, 0, 0]), "tau: expected 4 elements, got 3"),
-    ("torque_cmd", _with(GOOD_TC, tau=[0, 0, 0, "x"]), "tau[3]: expected number, got string"),
-    ("torque_cmd", _with(GOOD_TC, tau=[0, 0, 0, None]), "tau[3]: expected number, got null"),
-    ("torque_cmd", _with(GOOD_TC, tau={"a": 1}), "tau: expected array, got object"),
-    ("drift.Command", b'{"t_ns":1,"seq":1,"verb":"launch","args":{},"sender":"x"}', "verb: 'launch' is not one of"),
-    ("drift.Command", b'{"t_ns":1,"seq":1,"verb":"arm","args":[],"sender":"x"}', "args: expected an object"),
-    ("cmd_reply", b'{"t_ns":1,"seq":1,"verb":"arm","accepted":1,"reason":""}', "accepted: expected boolean"),
-    ("event", b'{"t_ns":1,"seq":1,"level":"fatal","source":"a","text":"b"}', "level: 'fatal' is not one of"),
+    ("torque_cmd", b'{"t_ns":1,"seq":0,"tau":[0,0,0,0]} trailing', "not JSON"),
+    ("torque_cmd", b"[1,2,3]", "drift.TorqueCmd: Expected `object`, got `array`"),
+    ("torque_cmd", b"null", "drift.TorqueCmd: Expected `object`, got `null`"),
+    ("torque_cmd", _with(GOOD_TC, tau=_DROP), "drift.TorqueCmd.tau: missing required field"),
+    ("torque_cmd", _with(GOOD_TC, t_ns="1"), "t_ns: Expected `int`, got `str`"),
+    ("torque_cmd", _with(GOOD_TC, t_ns=1.0), "t_ns: Expected `int`, got `float`"),
+    ("torque_cmd", _with(GOOD_TC, t_ns=-1), "t_ns: Expected `int` >= 0"),
+    ("torque_cmd", _with(GOOD_TC, seq=True), "seq: Expected `int`, got `bool`"),
+    ("torque_cmd", _with(GOOD_TC, tau=[0, 0, 0]), "tau: Expected `array` of length >= 4"),
+    ("torque_cmd", _with(GOOD_TC, tau=[0, 0, 0, "x"]), "tau[3]: Expected `float`, got `str`"),
+    ("torque_cmd", _with(GOOD_TC, tau=[0, 0, 0, None]), "tau[3]: Expected `float`, got `null`"),
+    ("torque_cmd", _with(GOOD_TC, tau={"a": 1}), "tau: Expected `array`, got `object`"),
+    ("drift.Command", b'{"t_ns":1,"seq":1,"verb":"launch","args":{},"sender":"x"}', "drift.Command.verb: Invalid enum value 'launch'"),
+    ("drift.Command", b'{"t_ns":1,"seq":1,"verb":"arm","args":[],"sender":"x"}', "args: Expected `object`, got `array`"),
+    ("cmd_reply", b'{"t_ns":1,"seq":1,"verb":"arm","accepted":1,"reason":""}', "accepted: Expected `bool`, got `int`"),
+    ("event", b'{"t_ns":1,"seq":1,"level":"fatal","source":"a","text":"b"}', "level: Invalid enum value 'fatal'"),
     ("state", b'{"t_ns":1}', "seq: missing required field"),
     ("can_stats", b'{"t_ns":1,"seq":1,"rx_frames":0,"tx_frames":0,"rx_errors":{"crc":0.5},"error_frames":0,'
-                  b'"bus_load":0.1,"age_ms":[]}', "rx_errors['crc']: expected integer"),
+                  b'"bus_load":0.1,"age_ms":[]}', "rx_errors[...]: Expected `int`, got `float`"),
     ("can_stats", b'{"t_ns":1,"seq":1,"rx_frames":0,"tx_frames":0,"rx_errors":{},"error_frames":0,'
-                  b'"bus_load":-0.1,"age_ms":[]}', "bus_load: -0.1 is below the minimum 0.0"),
+                  b'"bus_load":-0.1,"age_ms":[]}', "bus_load: Expected `float` >= 0.0"),
     ("frames", b'{"t_ns":1,"seq":1,"id":14,"dlc":4,"data":"cdcc4c","dir":"tx"}', "data: 3 bytes but dlc=4"),
-    ("frames", b'{"t_ns":1,"seq":1,"id":14,"dlc":1,"data":"zz","dir":"tx"}', "data: must be an even-length hex"),
-    ("frames", b'{"t_ns":1,"seq":1,"id":14,"dlc":9,"data":"","dir":"tx"}', "dlc: 9 is above the maximum 8"),
+    ("frames", b'{"t_ns":1,"seq":1,"id":14,"dlc":1,"data":"zz","dir":"tx"}', "data: Expected `str` matching regex"),
+    ("frames", b'{"t_ns":1,"seq":1,"id":14,"dlc":9,"data":"","dir":"tx"}', "dlc: Expected `int` <= 8"),
     ("frames", b'{"t_ns":1,"seq":1,"id":4096,"dlc":0,"data":"","dir":"tx"}', "does not fit 11 bits"),
-    ("frames", b'{"t_ns":1,"seq":1,"id":14,"dlc":0,"data":"","dir":"up"}', "dir: 'up' is not one of rx|tx"),
+    ("frames", b'{"t_ns":1,"seq":1,"id":14,"dlc":0,"data":"","dir":"up"}', "dir: Invalid enum value 'up'"),
     ("feedback", b'{"t_ns":1,"seq":1,"tau_meas":[0,0,0,0],"wheel_speed":[0,0,0,0],"axis_state":[8,8,8,8],'
-                 b'"axis_error":[0,0,0,4294967296]}', "axis_error[3]: 4294967296 is above the maximum"),
+                 b'"axis_error":[0,0,0,4294967296]}', "axis_error[3]: Expected `int` <= 4294967295"),
     ("state", json.dumps({**json.loads(SAMPLES["drift.State"].encode()), "ref": {"u": 1, "beta": 0}}).encode(),
-     "ref.r: missing required field"),
+     "drift.State.ref.r: missing required field"),
 ])
 def test_garbage_is_rejected_with_a_one_line_reason(stream, payload, reason):
     with pytest.raises(MessageError) as e:
@@ -350,7 +374,7 @@ def test_schemas_are_valid_and_validate_encoded_messages(name):
     jsonschema.Draft202012Validator.check_schema(schema)
     assert schema["title"] == name and schema["$schema"] == m.JSON_SCHEMA_DIALECT
     cls = m.message_type(name)
-    assert list(schema["properties"]) == list(cls._fields)
+    assert list(schema["properties"]) == list(cls.__struct_fields__)
     assert {"t_ns", "seq"} <= set(schema["required"])
     v = jsonschema.Draft202012Validator(schema)
     v.validate(json.loads(SAMPLES[name].encode()))
@@ -364,14 +388,14 @@ def test_schemas_are_valid_and_validate_encoded_messages(name):
 
 def test_schema_details():
     s = m.json_schema("state")
-    assert s["properties"]["phase"]["enum"] == list(m.PHASES)
-    assert s["properties"]["beta_est"]["type"] == ["number", "null"]
+    assert sorted(s["properties"]["phase"]["enum"]) == sorted(m.PHASES)
+    assert s["properties"]["beta_est"]["anyOf"] == [{"type": "number"}, {"type": "null"}]
     assert s["properties"]["ref"]["required"] == ["u", "beta", "r"]
     assert "[rad]" in s["properties"]["beta_est"]["description"]
     tc = m.json_schema("torque_cmd")["properties"]["tau"]
     assert (tc["minItems"], tc["maxItems"], tc["items"]["type"]) == (4, 4, "number")
     cmd = m.json_schema("drift.Command")
-    assert cmd["properties"]["verb"]["enum"] == list(keys.VERBS)
+    assert sorted(cmd["properties"]["verb"]["enum"]) == sorted(keys.VERBS)
     assert set(cmd["required"]) == {"t_ns", "seq", "verb"}
     # copies: mutating one does not change the next
     s["title"] = "x"
@@ -422,178 +446,80 @@ def test_foxglove_schema_layout():
     assert [c["const"] for c in m.FOXGLOVE_LOG["properties"]["level"]["oneOf"]] == [0, 1, 2, 3, 4, 5]
 
 
-# --- fast text encoders: exactly the bytes of the checked path -------------
-#
-# Every message class's encode() is a generated text encoder; _encode_checked
-# is the reference (wire dict -> json's encoder). They must agree on every
-# input: the same bytes, or the same MessageError.
-
-EDGE_FLOATS = [0.0, -0.0, 1.0, -1.0, 0.1, -0.42, 1 / 3, 2.0 ** 53, 2.0 ** 53 + 2, 1e15, 1e16, 9.999999999999999e15,
-               1e-4, 1e-5, 1e-7, 1e22, 1e23, 1.7976931348623157e308, -1.7976931348623157e308, 5e-324, -5e-324,
-               2.2250738585072014e-308, 123456789.123456789, 0.30000000000000004, math.pi, 4.0e-320]
-JUNK = [math.nan, -math.nan, math.inf, -math.inf, None, True, False, 0, 1, -1, 7, 2 ** 63 - 1, 2 ** 63, -2 ** 63,
-        10 ** 30, "", "hold", "x\u00e9\u2028\"\\\x00", b"ab", bytearray(b"\x01"), [], [1.0], [0.0] * 4, (0.0,) * 4,
-        [0.0] * 5, [math.nan] * 4, [None] * 4, [1, 2, 3, 4], [True] * 4, {}, {"a": 1}, {1: 2}, {"a": math.nan},
-        {"a": [1, {"b": None}]}, np.float64(0.1), np.float64(math.nan), np.float32(0.1), np.int64(3), np.uint8(4),
-        np.bool_(True), np.array([0.5, 0.25, 0.0, 1.0]), np.zeros(4, dtype=np.float32), np.array(1.0),
-        np.array([1, 2, 3, 4]), m.Ref(1.0, 2.0, 3.0), m.Ref(math.nan, 0.0, 0.0), (1.0, 2.0, 3.0), object()]
 
 
-def _finite_floats(lo=None):
-    f = st.floats(allow_nan=False, allow_infinity=False, min_value=lo)
-    edge = [x for x in EDGE_FLOATS if lo is None or x >= lo]
-    return st.one_of(f, st.sampled_from(edge), st.sampled_from(edge).map(np.float64), f.map(np.float64))
+# --- the non-finite rule on every float of every message, against the schema --
+
+def _float_slots(value, path=()):
+    """Paths (attribute names / list indices) of every float in a message."""
+    if isinstance(value, float):
+        yield path
+    elif isinstance(value, list):
+        for i, x in enumerate(value):
+            yield from _float_slots(x, path + (i,))
+    elif isinstance(value, m.Record):
+        for name in value.__struct_fields__:
+            yield from _float_slots(getattr(value, name), path + (name,))
 
 
-def _valid(hint, meta):
-    """A strategy of wire-ready values for a field (mostly what the fast path takes)."""
-    import typing
-
-    inner, nullable = m._unwrap_optional(hint)
-    origin = typing.get_origin(inner)
-    lo, hi = meta.get("min"), meta.get("max")
-    if inner is float:
-        s = _finite_floats(lo)
-    elif inner is int:
-        s = st.integers(int(lo) if lo is not None else -2 ** 70, int(hi) if hi is not None else 2 ** 70)
-    elif inner is bool:
-        s = st.booleans()
-    elif inner is str:
-        s = st.text(max_size=12)
-    elif origin is typing.Literal:
-        s = st.sampled_from(typing.get_args(inner))
-    elif origin is list:
-        (ih,) = typing.get_args(inner)
-        item = _valid(ih, {"min": meta.get("item_min"), "max": meta.get("item_max")})
-        n = meta.get("length")
-        s = st.lists(item, min_size=n or 0, max_size=n or 6)
-        s = st.one_of(s, s.map(tuple))
-    elif origin is dict:
-        _, vh = typing.get_args(inner)
-        if vh is typing.Any:
-            json_leaf = st.one_of(st.none(), st.booleans(), st.integers(), _finite_floats(), st.text(max_size=5))
-            v = st.recursive(json_leaf, lambda c: st.one_of(st.lists(c, max_size=3),
-                                                           st.dictionaries(st.text(max_size=4), c, max_size=3)),
-                             max_leaves=6)
-        else:
-            v = _valid(vh, {"min": meta.get("item_min"), "max": meta.get("item_max")})
-        s = st.dictionaries(st.text(max_size=6), v, max_size=4)
-    elif isinstance(inner, type) and issubclass(inner, m._Struct):
-        s = st.builds(inner, *[_valid(c_hint, c_meta) for c_hint, c_meta in _hints(inner)])
-    else:
-        raise AssertionError(hint)
-    return st.one_of(st.none(), s) if nullable else s
-
-
-def _hints(cls):
-    import dataclasses
-    import typing
-
-    h = typing.get_type_hints(cls)
-    return [(h[f.name], dict(f.metadata)) for f in dataclasses.fields(cls)]
-
-
-def _outcome(f):
-    try:
-        return ("bytes", f())
-    except MessageError as e:
-        return ("MessageError", str(e))
-    except Exception as e:  # noqa: BLE001 - whatever the checked path raises, the fast one must too
-        return (type(e).__name__, str(e))
-
-
-def _assert_same(cls, values: dict):
-    import dataclasses
-
-    msg = cls(**values)
-    want = _outcome(msg._encode_checked)
-    assert _outcome(msg.encode) == want, (cls.__name__, values)
-    fresh = dict(values)  # json_bytes builds nothing, but the fallback builds the message from these
-    assert _outcome(lambda: cls.json_bytes(**fresh)) == _outcome(lambda: cls(**values)._encode_checked())
-    return want[0] == "bytes", cls._fast_text(*(getattr(msg, f.name) for f in dataclasses.fields(cls)))
-
-
-CLASSES = sorted(m.MESSAGE_TYPES.values(), key=lambda c: c.schema_name)
-
-
-@settings(max_examples=400, deadline=None)
-@given(st.sampled_from(CLASSES), st.data())
-def test_fast_encoder_matches_checked_on_valid_values(cls, data):
-    import dataclasses
-
-    vals = {f.name: data.draw(_valid(h, meta), label=f.name)
-            for f, (h, meta) in zip(dataclasses.fields(cls), _hints(cls))}
-    if cls is m.CanFrame and data.draw(st.booleans(), label="consistent frame"):
-        vals.update(ext=False, rtr=False, err=data.draw(st.booleans()), id=data.draw(st.integers(0, 0x7FF)))
-        vals["data"] = data.draw(st.binary(max_size=8)).hex()
-        vals["dlc"] = len(vals["data"]) // 2
-    ok, fast = _assert_same(cls, vals)
-    if ok and cls is not m.CanFrame:
-        assert fast is not m._FAIL_  # wire-ready values really took the fast path (float64 included)
-
-
-@settings(max_examples=600, deadline=None)
-@given(st.sampled_from(sorted(SAMPLES)), st.data())
-def test_fast_encoder_matches_checked_on_edge_and_junk_values(name, data):
-    """One or two fields of a valid message replaced by edge values and junk of every kind."""
-    import dataclasses
-
-    base = SAMPLES[name]
-    cls = type(base)
-    vals = {f.name: getattr(base, f.name) for f in dataclasses.fields(cls)}
-    pool = st.one_of(st.sampled_from(JUNK), st.sampled_from(EDGE_FLOATS), _finite_floats(),
-                     st.lists(st.one_of(st.sampled_from(EDGE_FLOATS + JUNK[:16]), _finite_floats()),
-                              min_size=3, max_size=5))
-    for _ in range(data.draw(st.integers(1, 2))):
-        vals[data.draw(st.sampled_from(sorted(vals)))] = data.draw(pool)
-    _assert_same(cls, vals)
+def _replaced(value, path, new):
+    if not path:
+        return new
+    head, rest = path[0], path[1:]
+    if isinstance(value, list):
+        return [_replaced(x, rest, new) if i == head else x for i, x in enumerate(value)]
+    return msgspec.structs.replace(value, **{head: _replaced(getattr(value, head), rest, new)})
 
 
 @pytest.mark.parametrize("name", sorted(SAMPLES))
-def test_fast_encoder_is_taken_for_the_samples(name):
-    import dataclasses
-
-    msg = SAMPLES[name]
-    fast = type(msg)._fast_text(*(getattr(msg, f.name) for f in dataclasses.fields(type(msg))))
-    assert fast == msg._encode_checked() == msg.encode()
-
-
-def test_fast_encoder_edge_texts():
-    """The texts themselves, for the cases that differ between float printers."""
-    t = m.TorqueCmd(t_ns=0, seq=0, tau=[-0.0, 1e16, 5e-324, np.float64(1e-7)])
-    assert t.encode() == b'{"t_ns":0,"seq":0,"tau":[-0.0,1e+16,5e-324,1e-07]}' == t._encode_checked()
-    s = _state(beta_std=-0.0, u=None, phase="hold", safety_state="\u00e9\"")
-    assert s.encode() == s._encode_checked() and b'"beta_std":-0.0' in s.encode()
-    assert b'"safety_state":"\\u00e9\\""' in s.encode()
-    with pytest.raises(MessageError, match=r"beta_std: -1\.0 is below the minimum 0\.0"):
-        _state(beta_std=-1.0).encode()
-    with pytest.raises(MessageError, match=r"State\.u: non-finite"):
-        m.State.json_bytes(**{**{f: getattr(s, f) for f in m.State._fields}, "u": math.inf})
-    r = m.CommandReply(t_ns=1, seq=2, verb="arm", accepted=True, reason="ok")
-    assert r.encode() == b'{"t_ns":1,"seq":2,"verb":"arm","accepted":true,"reason":"ok"}' == r._encode_checked()
-    f = m.CanFrame.json_bytes(t_ns=1, seq=2, id=0x123, dlc=2, data=b"\xab\xcd", dir="rx", err=True)
-    assert f == m.CanFrame(1, 2, 0x123, 2, "abcd", "rx", err=True)._encode_checked()
-
-
-@settings(max_examples=400, deadline=None)
-@given(st.one_of(st.integers(-5, 2 ** 64), st.sampled_from(JUNK)),
-       *[st.one_of(_finite_floats(), st.sampled_from(EDGE_FLOATS + JUNK)) for _ in range(3)],
-       st.one_of(st.just("world"), st.text(max_size=6), st.sampled_from(JUNK)))
-def test_pose_in_frame_json_matches_the_dict_path(t_ns, X, Y, psi, frame_id):
-    assert _outcome(lambda: m.pose_in_frame_json(t_ns, X, Y, psi, frame_id)) == \
-        _outcome(lambda: m._dumps_ascii(m.pose_in_frame(t_ns, X, Y, psi, frame_id)))
+def test_nan_is_null_exactly_where_the_schema_allows_null_and_inf_never(name):
+    validator = jsonschema.Draft202012Validator(m.json_schema(name))
+    slots = list(_float_slots(SAMPLES[name]))
+    assert slots or name in ("drift.Safety", "drift.Event", "drift.CommandReply", "drift.CanFrame", "drift.Command")
+    for path in slots:
+        where = "".join(f"[{p}]" if isinstance(p, int) else f".{p}" for p in path)
+        for inf in (math.inf, -math.inf):
+            with pytest.raises(MessageError, match=re.escape(f"{name}{where}: non-finite float")):
+                _replaced(SAMPLES[name], path, inf).encode()
+        nan = _replaced(SAMPLES[name], path, math.nan)
+        try:
+            payload = nan.encode()
+        except MessageError as e:
+            assert e.reason == f"{name}{where}: non-finite float nan in a non-nullable field"
+            with_null = json.loads(SAMPLES[name].encode())
+            node = with_null
+            for p in path[:-1]:
+                node = node[p]
+            node[path[-1]] = None
+            assert not validator.is_valid(with_null), where  # the schema says not nullable too
+        else:
+            validator.validate(json.loads(payload))  # null there is valid
+            assert m.decode(name, payload) == _replaced(SAMPLES[name], path, None)
 
 
-def test_memoized_numbers_print_exactly_as_repr():
-    """fld(memo=True) fields look their text up in a shared table: zeros (0.0 == -0.0) never go in it."""
-    m._MEMO.clear()
-    for v in [0.0, -0.0, 1e16, 5e-324, 0.1, 0.1, -0.0, 0.0, 2.0 ** 60, -1e-7]:
-        t = m.TorqueCmd(t_ns=0, seq=0, tau=[v, -v, np.float64(v), v])
-        assert t.encode() == t._encode_checked()
-        want = m._dumps_ascii(m.pose_in_frame(3, v, -v, 0.5))
-        assert m.pose_in_frame_json(3, v, -v, 0.5) == want
-    assert 0.0 not in m._MEMO and m._MEMO[0.1] == "0.1" and m._MEMO[1e16] == "1e+16"
-    assert b"[-0.0,0.0,-0.0,-0.0]" in m.TorqueCmd(t_ns=0, seq=0, tau=[-0.0, 0.0, -0.0, -0.0]).encode()
-    for i in range(m._MEMO_MAX + 10):
-        assert m._memo_repr(i + 0.5) == repr(i + 0.5)
-    assert 0 < len(m._MEMO) <= m._MEMO_MAX
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.floats(allow_nan=False, allow_infinity=False), min_size=4, max_size=4),
+       st.integers(0, 2**63 - 1))
+def test_every_finite_float_round_trips_exactly(tau, t_ns):
+    msg = m.TorqueCmd(t_ns=t_ns, seq=0, tau=tau)
+    back = m.decode("torque_cmd", msg.encode())
+    assert back == msg and [math.copysign(1, x) for x in back.tau] == [math.copysign(1, x) for x in tau]
+    assert json.loads(msg.encode())["tau"] == tau  # Python's json reads msgspec's float text the same
+
+
+def test_dumps_refuses_non_finite_like_json_did():
+    assert m.dumps({"a": [1.5, None], "b": "null"}) == b'{"a":[1.5,null],"b":"null"}'
+    for bad in ({"a": math.nan}, {"a": [0.0, {"b": math.inf}]}):
+        with pytest.raises(ValueError, match="non-finite"):
+            m.dumps(bad)
+    with pytest.raises(TypeError):
+        m.dumps({"a": object()})
+    assert m.pose_in_frame_json(5, 1.0, 2.0, 0.0) == m.dumps(m.pose_in_frame(5, 1.0, 2.0, 0.0))
+
+
+def test_can_frame_json_is_the_frame_encoding():
+    for err in (False, True):
+        want = m.CanFrame(t_ns=3, seq=4, id=0x123, dlc=2, data=b"\xab\xcd", dir="rx", err=err).encode()
+        assert m.can_frame_json(3, 4, 0x123, b"\xab\xcd", "rx", err) == want
+    with pytest.raises(MessageError, match="does not fit 11 bits"):
+        m.CanFrame(t_ns=3, seq=4, id=0x800, dlc=0, data="", dir="rx")

@@ -104,7 +104,7 @@ def test_local_link_command_round_trip_and_cmd_reply_telemetry():
 
 
 @pytest.mark.parametrize("payload, kind, reason_part", [
-    (b"\xff\xfegarbage", "bad_payload", "not valid UTF-8"),
+    (b"\xff\xfegarbage", "bad_payload", "not JSON"),
     (b"{not json", "bad_payload", "not JSON"),
     (b'{"t_ns":1,"seq":1,"verb":"fly"}', "unknown_verb", "verb"),
     (b'{"t_ns":1,"seq":1,"verb":"disarm"}', "verb_mismatch", "does not match"),

@@ -70,12 +70,8 @@ In the loop, once per period (vehicle_agent/loop.py's Agent.step does this)::
 """
 from __future__ import annotations
 
-import dataclasses
-import inspect
 import itertools
-import json
 import logging
-import operator
 import threading
 import time
 from collections import deque
@@ -83,14 +79,14 @@ from concurrent.futures import Future
 from dataclasses import dataclass, field
 from typing import Any, Callable, NamedTuple, Optional, Union
 
+import msgspec
+
 from protocol import keys, zenoh_rules
 from protocol import messages as m
 
 from .command_desk import COMMAND_VERBS, TIMEOUT_REASON, CommandDesk, PendingCommand
 
 log = logging.getLogger("vehicle_agent.telemetry")
-
-_ENC = json.JSONEncoder(ensure_ascii=True, allow_nan=False, separators=(",", ":"), check_circular=False)
 
 
 class LinkError(RuntimeError):
@@ -189,46 +185,9 @@ def _stream_of(msg: Any) -> str:
     return stream
 
 
-def _wire_fields(cls: type) -> Optional[Callable[[Any], tuple]]:
-    """A getter for cls's wire fields after (t_ns, seq), in json_bytes order; None if cls has no such form."""
-    try:
-        params = list(inspect.signature(cls.json_bytes).parameters.values())
-    except (AttributeError, TypeError, ValueError):
-        return None
-    names = [p.name for p in params]
-    if names[:2] != ["t_ns", "seq"] or any(p.kind is not p.POSITIONAL_OR_KEYWORD for p in params):
-        return None  # e.g. the generic json_bytes(*args, **fields) of a class with __post_init__
-    rest = names[2:]
-    if not rest:
-        return lambda msg: ()
-    if len(rest) == 1:
-        (name,) = rest
-        return lambda msg: (getattr(msg, name),)
-    return operator.attrgetter(*rest)
-
-
-_WIRE_FIELDS: dict[type, Optional[Callable[[Any], tuple]]] = {}
-
-
 def encode_with_seq(msg: m.Message, seq: int) -> bytes:
-    """msg's wire bytes with seq replaced (field order kept, msg itself untouched).
-
-    Through the class's generated json_bytes (the same bytes as encode(), about twice as fast as
-    to_dict + json on the publisher thread); the dict path is the fallback for a class without it.
-    """
-    cls = type(msg)
-    try:
-        get = _WIRE_FIELDS[cls]
-    except KeyError:
-        get = _WIRE_FIELDS[cls] = _wire_fields(cls)
-    if get is not None:
-        return cls.json_bytes(msg.t_ns, seq, *get(msg))  # type: ignore[attr-defined]
-    d = msg.to_dict()
-    d["seq"] = seq
-    try:
-        return _ENC.encode(d).encode("ascii")
-    except (TypeError, ValueError) as e:
-        raise m.MessageError(f"{msg.schema_name}: cannot encode as JSON: {e}") from None
+    """msg's wire bytes with seq replaced (field order kept, msg itself untouched)."""
+    return msgspec.structs.replace(msg, seq=seq).encode()
 
 
 # --- Zenoh config -----------------------------------------------------------
@@ -428,7 +387,7 @@ class AgentLink:
         """An answer from the loop (or a timeout): stamp, publish on cmd_reply, answer the query."""
         with self._ctl_lock:  # stamp and append together: cmd_reply leaves in seq order whichever thread answers
             seq = self._stamper.stamp("cmd_reply", decimate=False)
-            reply = dataclasses.replace(reply, seq=seq)
+            reply = msgspec.structs.replace(reply, seq=seq)
             if not self._closed:
                 self._push_ctl(Outgoing("cmd_reply", reply, seq))
             else:
@@ -578,7 +537,7 @@ class LocalLink:
         if self._closed:
             self.dropped[stream] += 1
             return
-        self._emit(stream, msg if msg.seq == seq else dataclasses.replace(msg, seq=seq))
+        self._emit(stream, msg if msg.seq == seq else msgspec.structs.replace(msg, seq=seq))
 
     def _emit(self, stream: str, msg: m.Message) -> None:
         self.published[stream] += 1
@@ -588,7 +547,7 @@ class LocalLink:
             self.messages.append((self._keys[stream], msg))
 
     def _publish_reply(self, reply: m.CommandReply, respond: Optional[Callable[[m.CommandReply], None]]) -> None:
-        reply = dataclasses.replace(reply, seq=self._stamper.stamp("cmd_reply", decimate=False))
+        reply = msgspec.structs.replace(reply, seq=self._stamper.stamp("cmd_reply", decimate=False))
         if not self._closed:
             self._emit("cmd_reply", reply)
         if respond is not None:
