@@ -7,6 +7,7 @@ scan), by walking the value with its msgspec type info. A message without
 None/NaN values pays nothing else.
 """
 import math
+import operator
 import re
 from typing import Any, Optional
 
@@ -91,8 +92,6 @@ def validation_reason(name: str, e: msgspec.ValidationError) -> str:
     return f"{name}{path}: {text}".replace("\n", " ")
 
 
-#
-
 def _nullable(t: Any) -> tuple[Any, bool]:
     if isinstance(t, _mi.Metadata):
         t = t.type
@@ -137,3 +136,69 @@ def check_value(t: Any, v: Any, path: str = "") -> Optional[str]:
         if p is not None:
             return f"{path}{p}: non-finite float"
     return None
+
+
+_INF = math.inf
+
+
+class NullPlan:
+    """What "null" in a message's bytes may hide, found cheaply (built once per message class).
+
+    Fast path: each None or NaN in a nullable field is one null token; when
+    the bytes hold exactly that many "null"s, none is a NaN/inf/None where
+    the rules forbid it (a string containing "null" only adds tokens, and
+    sends the message down the checked path). Checked path: a null where
+    the schema has none makes the typed decoder fail (one msgspec decode),
+    and inf in a nullable field (written as null too) is looked for with
+    ``inf in values``. Free-form (Any) fields and nested nullables take the
+    full walk, check_value, which also names the field for the error.
+    """
+
+    def __init__(self, info: Any):
+        self.info = info
+        nullable, self.floats, self.lists = [], [], []
+        self.walk = False
+        simple = (_mi.FloatType, _mi.IntType, _mi.StrType, _mi.BoolType, _mi.LiteralType)
+        omits = info.cls.__struct_config__.omit_defaults
+        for f in info.fields:
+            t, null = _nullable(f.type)
+            if null and isinstance(t, simple):
+                if not (omits and f.default is None):  # a None left out of the JSON is no null token
+                    nullable.append(f.name)
+                if isinstance(t, _mi.FloatType):
+                    self.floats.append(f.name)
+            elif isinstance(t, _mi.ListType) and isinstance(_nullable(t.item_type)[0], simple):
+                if _nullable(t.item_type)[1]:
+                    self.lists.append(f.name)
+            elif isinstance(t, _mi.DictType) and isinstance(_nullable(t.value_type)[0], simple):
+                self.walk = self.walk or _nullable(t.value_type)[1]
+            elif isinstance(t, _mi.StructType):
+                self.walk = self.walk or not all(isinstance(_nullable(g.type)[0], simple) and not _nullable(g.type)[1]
+                                                 for g in t.fields)
+            elif not isinstance(t, simple):
+                self.walk = True
+        self._get = (lambda m: ()) if not nullable else (
+            (lambda m, n=nullable[0]: (getattr(m, n),)) if len(nullable) == 1 else operator.attrgetter(*nullable))
+
+    def broken(self, msg: Any, data: bytes, decoder: Any) -> Optional[str]:
+        """"path: reason" of the first broken non-finite/None rule in msg (encoded as data), or None."""
+        if self.walk:
+            return check_value(self.info, msg)
+        vals = list(self._get(msg))
+        for n in self.lists:
+            v = getattr(msg, n)
+            vals.extend(v if isinstance(v, list) else [0.0])  # an array: never a None, so the checked path
+        nulls = data.count(b"null")
+        legit = vals.count(None)
+        if legit < nulls:
+            legit += sum(1 for v in vals if v != v)  # NaN (None != None is False)
+        if legit == nulls:
+            return None
+        try:
+            decoder.decode(data)
+        except msgspec.ValidationError:
+            return check_value(self.info, msg)  # names the field (None: a bound, which decode checks)
+        vals = [getattr(msg, n) for n in self.floats]
+        for n in self.lists:
+            vals.extend(getattr(msg, n))
+        return check_value(self.info, msg) if (_INF in vals or -_INF in vals) else None

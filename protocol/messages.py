@@ -41,7 +41,7 @@ import msgspec.inspect as _mi
 from msgspec import Meta
 
 from protocol import keys
-from protocol.codec import MessageError, check_value, dumps, encode_json, parse_json, validation_reason
+from protocol.codec import MessageError, NullPlan, dumps, encode_json, parse_json, validation_reason
 from protocol.foxglove import (EVENT_TO_FOXGLOVE_LEVEL, FOXGLOVE_FRAME_TRANSFORM, FOXGLOVE_LOG, FOXGLOVE_LOG_LEVELS,
                                FOXGLOVE_POSE_IN_FRAME, FOXGLOVE_SCHEMAS, foxglove_log, foxglove_time, frame_transform,
                                log_from_event, pose_in_frame, pose_in_frame_json, yaw_quaternion)
@@ -67,7 +67,7 @@ class Message(Record):
     stream: ClassVar[Optional[str]]  # telemetry stream name, if it is one
     schema_json: ClassVar[bytes]  # the JSON Schema's text, what goes into MCAP
     _decoder: ClassVar[msgspec.json.Decoder]
-    _type_info: ClassVar[Any]
+    _null_plan: ClassVar[NullPlan]
 
     def encode(self) -> bytes:
         """The compact JSON bytes of this message (MessageError for a non-finite or None value it may not hold)."""
@@ -75,8 +75,8 @@ class Message(Record):
             data = encode_json(self)
         except (TypeError, ValueError, OverflowError) as e:
             raise MessageError(f"{self.schema_name}: cannot encode as JSON: {e}") from None
-        if b"null" in data:
-            bad = check_value(self._type_info, self)
+        if b"null" in data:  # a None, or a NaN/inf msgspec wrote as null (protocol.codec.NullPlan)
+            bad = self._null_plan.broken(self, data, self._decoder)
             if bad:
                 raise MessageError(self.schema_name + bad)
         return data
@@ -128,7 +128,7 @@ def _message(schema_name: str, stream: Optional[str] = None):
         cls.schema_name = schema_name
         cls.stream = stream
         cls._decoder = msgspec.json.Decoder(cls)
-        cls._type_info = _mi.type_info(cls)
+        cls._null_plan = NullPlan(_mi.type_info(cls))
         MESSAGE_TYPES[schema_name] = cls
         if stream is not None:
             STREAM_TYPES[stream] = cls

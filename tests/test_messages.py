@@ -523,3 +523,25 @@ def test_can_frame_json_is_the_frame_encoding():
         assert m.can_frame_json(3, 4, 0x123, b"\xab\xcd", "rx", err) == want
     with pytest.raises(MessageError, match="does not fit 11 bits"):
         m.CanFrame(t_ns=3, seq=4, id=0x800, dlc=0, data="", dir="rx")
+
+
+_ODD = [None, math.nan, math.inf, -math.inf, 0.5, "null", "x null", 3, [None, math.nan], [math.inf, 1.0], [1.0] * 5]
+
+
+@settings(max_examples=500, deadline=None)
+@given(st.sampled_from(sorted(SAMPLES)), st.data())
+def test_null_token_count_shortcut_agrees_with_the_full_walk(name, data):
+    """encode() counts null tokens to skip its checks; it must reject exactly what the full walk rejects."""
+    from protocol.codec import check_value
+
+    base = SAMPLES[name]
+    fields = base.__struct_fields__
+    changes = {f: data.draw(st.sampled_from(_ODD)) for f in data.draw(st.sets(st.sampled_from(fields), max_size=3))}
+    msg = msgspec.structs.replace(base, **changes) if name != "drift.CanFrame" else base
+    want = check_value(type(msg)._null_plan.info, msg)
+    try:
+        msg.encode()
+    except MessageError as e:
+        assert want is not None and e.reason == name + want, changes
+    else:
+        assert want is None, (changes, want)
