@@ -73,7 +73,8 @@ class _KeyInfo:
     kind: str  # stream name, "truth", "frames" or "" (unknown)
     vid: str
     schema_name: str = ""
-    schema: Optional[dict] = None
+    schema: Optional[bytes] = None
+    pose_topic: str = ""  # derived foxglove.PoseInFrame topic (state: the agent's, truth: the HIL's)
 
 
 @dataclass
@@ -126,7 +127,11 @@ class LogSink:
             info = _KeyInfo(cls, kind if cls else "", pk.vehicle_id)
             if cls is not None:
                 info.schema_name = cls.schema_name
-                info.schema = cls.json_schema()
+                info.schema = cls.schema_json
+                if kind == "state":
+                    info.pose_topic = keys.foxglove_topic(pk.vehicle_id, "pose")
+                elif kind == "truth":
+                    info.pose_topic = keys.hil_foxglove_topic(pk.vehicle_id, "pose")
         self._info[key] = info
         return info
 
@@ -163,7 +168,7 @@ class LogSink:
         self._last_log_ns = t
         if self.w is not None:
             try:
-                self.w.write(key, info.schema_name, info.schema, payload, t, msg.t_ns, msg.seq)
+                self.w.write_encoded(key, info.schema_name, payload, t, msg.seq, info.schema, msg.t_ns)
                 self.stats.written += 1
             except Exception as e:
                 self.stats.write_errors += 1
@@ -172,9 +177,9 @@ class LogSink:
         kind = info.kind
         if kind == "state":
             if msg.X is not None and msg.Y is not None and msg.psi is not None:  # type: ignore[attr-defined]
-                self._pose(keys.foxglove_topic(vid, "pose"), t, msg.X, msg.Y, msg.psi)  # type: ignore[attr-defined]
+                self._pose(info.pose_topic, t, msg.X, msg.Y, msg.psi)  # type: ignore[attr-defined]
         elif kind == "truth":
-            self._pose(keys.hil_foxglove_topic(vid, "pose"), t, msg.X, msg.Y, msg.psi)  # type: ignore[attr-defined]
+            self._pose(info.pose_topic, t, msg.X, msg.Y, msg.psi)  # type: ignore[attr-defined]
         elif kind == "event":
             self._fox_log(vid, t, msg.level, msg.text, msg.source)  # type: ignore[attr-defined]
         elif kind == "safety":
@@ -203,7 +208,7 @@ class LogSink:
             if last is not None and t - last < self.pose_period_ns:
                 return
             self._last_pose[topic] = t
-        self.w.write(topic, _FOX_POSE, None, m.pose_in_frame(t, X, Y, psi), t)
+        self.w.write_encoded(topic, _FOX_POSE, m.pose_in_frame_json(t, X, Y, psi), t)
         self.stats.derived += 1
 
     def _fox_log(self, vid: str, t: int, level: str, text: str, name: str) -> None:

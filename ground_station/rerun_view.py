@@ -1,9 +1,10 @@
 """Live Rerun view of one or more cars: trajectory, heading, wheel torques, r / beta / u.
 
-High-rate values are buffered per series and sent with ``send_columns``
-every ``flush_interval_s`` (DESIGN.md "Logs": never one ``log`` call per
-sample); only the trajectory polyline (one call per flush) and rare text
-events use ``log``. A blueprint is sent at start and again when a new
+High-rate messages are queued per vehicle and stream as they arrive and
+turned into numpy columns for ``send_columns`` every ``flush_interval_s``
+(DESIGN.md "Logs": never one ``log`` call per sample, and no per-sample
+Python work beyond the queue append); only the trajectory polylines (at
+most once per ``trail_interval_s``) and rare text events use ``log``. A blueprint is sent at start and again when a new
 vehicle shows up, so the layout is useful on first open.
 
 Entity layout, per vehicle ``<v>`` (SI units, as in the logs):
@@ -13,9 +14,9 @@ Entity layout, per vehicle ``<v>`` (SI units, as in the logs):
     /<v>/world/car         Transform3D    pose (truth if present, else dead-reckoned), static body box
     /<v>/world/car/heading Arrows3D       static arrow along the body x axis
     /<v>/world/car/torque  Arrows3D       wheel torques, one arrow per wheel (columns)
-    /<v>/r/{meas,est,ref,truth}            yaw rate [rad/s]
-    /<v>/beta/{est,int,ref,truth}          sideslip [rad] (UKF, integrator, reference, HIL truth)
-    /<v>/u/{meas,est,ref,truth}            speed [m/s]
+    /<v>/r/agent, /<v>/r/truth            yaw rate [rad/s]: agent (meas, est, ref), HIL truth
+    /<v>/beta/agent, /<v>/beta/truth      sideslip [rad]: agent (UKF est, integrator, ref), HIL truth
+    /<v>/u/agent, /<v>/u/truth            speed [m/s]: agent (meas, est, ref), HIL truth
     /<v>/torque/{cmd,meas,truth}           4 series each, FL FR RL RR [N m]
     /<v>/events                            TextLog
 
@@ -36,32 +37,14 @@ WHEELS = ("FL", "FR", "RL", "RR")
 _LF, _LR, _HB = 0.175, 0.175, 0.155
 _WHEEL_XYZ = [[_LF, _HB, 0.0], [_LF, -_HB, 0.0], [-_LR, _HB, 0.0], [-_LR, -_HB, 0.0]]
 _TORQUE_ARROW_M_PER_NM = 0.25
+_BATCHED = frozenset(("state", "truth", "torque_cmd", "feedback"))
+# the agent's series of each quantity, one entity each: the State fields, in the column order flush() builds
+_AGENT_SERIES = (("r", ("meas", "est", "ref")), ("beta", ("est", "int", "ref")), ("u", ("meas", "est", "ref")))
 _COLORS = [(230, 80, 60), (60, 140, 230), (80, 190, 90), (200, 160, 40), (160, 90, 200)]
 
 
 class RerunError(Exception):
     """The Rerun sink could not be started (bad mode, viewer not reachable...)."""
-
-
-class _Series:
-    """One entity's pending samples: receive times, sender times, values."""
-
-    __slots__ = ("rx", "ag", "vals")
-
-    def __init__(self) -> None:
-        self.rx: list[int] = []
-        self.ag: list[int] = []
-        self.vals: list[Any] = []
-
-    def add(self, rx_ns: int, t_ns: int, v: Any) -> None:
-        self.rx.append(rx_ns)
-        self.ag.append(t_ns)
-        self.vals.append(v)
-
-    def take(self) -> tuple[list[int], list[int], list[Any]]:
-        out = (self.rx, self.ag, self.vals)
-        self.rx, self.ag, self.vals = [], [], []
-        return out
 
 
 def parse_mode(spec: str) -> tuple[str, Optional[str]]:
@@ -76,7 +59,7 @@ def parse_mode(spec: str) -> tuple[str, Optional[str]]:
 
 class RerunView:
     def __init__(self, spec: str, application_id: str = "drift-hil-ground-station",
-                 flush_interval_s: float = 0.2, trail_points: int = 5000):
+                 flush_interval_s: float = 0.5, trail_points: int = 5000, trail_interval_s: float = 1.0):
         import rerun as rr
 
         self.rr = rr
@@ -86,7 +69,9 @@ class RerunView:
         self.flush_interval_ns = int(flush_interval_s * 1e9)
         self.trail_points = trail_points
         self.vehicles: list[str] = []
-        self._series: dict[str, _Series] = {}
+        self._queued: dict[tuple[str, str], list[tuple[int, Any]]] = {}
+        self.trail_interval_ns = int(trail_interval_s * 1e9)
+        self._last_trail_ns = 0
         self._path: dict[str, list[tuple[float, float]]] = {}
         self._path_dirty: set[str] = set()
         self._last_flush_ns = 0
@@ -146,10 +131,9 @@ class RerunView:
                               ("torque/meas", [f"{w} meas" for w in WHEELS]),
                               ("torque/truth", [f"{w} truth" for w in WHEELS])):
             rec.log(f"/{vid}/{series}", rr.SeriesLines(names=names), static=True)
-        for q, kinds in (("r", ("meas", "est", "ref", "truth")), ("beta", ("est", "int", "ref", "truth")),
-                         ("u", ("meas", "est", "ref", "truth"))):
-            for s in kinds:
-                rec.log(f"/{vid}/{q}/{s}", rr.SeriesLines(names=[f"{vid} {q} {s}"]), static=True)
+        for q, kinds in _AGENT_SERIES:
+            rec.log(f"/{vid}/{q}/agent", rr.SeriesLines(names=[f"{vid} {q} {k}" for k in kinds]), static=True)
+            rec.log(f"/{vid}/{q}/truth", rr.SeriesLines(names=[f"{vid} {q} truth"]), static=True)
         try:
             rec.send_blueprint(self.blueprint(), make_active=True, make_default=True)
         except Exception:
@@ -157,65 +141,45 @@ class RerunView:
 
     # input
 
-    def _s(self, path: str) -> _Series:
-        s = self._series.get(path)
-        if s is None:
-            s = self._series[path] = _Series()
-        return s
-
     def add(self, vid: str, kind: str, msg: m.Message, rx_ns: int) -> None:
-        """kind: the telemetry stream name, 'truth' or 'frames' (ignored)."""
+        """kind: the telemetry stream name, 'truth' or 'frames' (ignored).
+
+        The high-rate streams are only queued here, as they came; flush()
+        turns each queue into numpy columns at once (one pass per stream and
+        flush, not per sample and series)."""
         if vid not in self.vehicles:
             self._add_vehicle(vid)
-        t = msg.t_ns
         self.samples += 1
-        if kind == "state":
-            st: m.State = msg  # type: ignore[assignment]
-            for path, val in ((f"/{vid}/r/meas", st.r), (f"/{vid}/r/est", st.r_est), (f"/{vid}/r/ref", st.ref.r),
-                              (f"/{vid}/beta/est", st.beta_est), (f"/{vid}/beta/int", st.beta_int),
-                              (f"/{vid}/beta/ref", st.ref.beta), (f"/{vid}/u/meas", st.u),
-                              (f"/{vid}/u/est", st.u_est), (f"/{vid}/u/ref", st.ref.u)):
-                if val is not None:
-                    self._s(path).add(rx_ns, t, val)
-            if st.X is not None and st.Y is not None and st.psi is not None:
-                self._trail(f"{vid}/est", st.X, st.Y)
-                if vid not in self._has_truth:
-                    self._s(f"/{vid}/world/car").add(rx_ns, t, (st.X, st.Y, st.psi))
-        elif kind == "truth":
-            tr: m.HilTruth = msg  # type: ignore[assignment]
-            self._has_truth.add(vid)
-            self._s(f"/{vid}/r/truth").add(rx_ns, t, tr.r)
-            self._s(f"/{vid}/beta/truth").add(rx_ns, t, tr.beta)
-            self._s(f"/{vid}/u/truth").add(rx_ns, t, tr.u)
-            self._s(f"/{vid}/torque/truth").add(rx_ns, t, tr.tau)
-            self._s(f"/{vid}/world/car").add(rx_ns, t, (tr.X, tr.Y, tr.psi))
-            self._trail(f"{vid}/truth", tr.X, tr.Y)
-        elif kind == "torque_cmd":
-            self._s(f"/{vid}/torque/cmd").add(rx_ns, t, msg.tau)  # type: ignore[attr-defined]
-            self._s(f"/{vid}/world/car/torque").add(rx_ns, t, msg.tau)  # type: ignore[attr-defined]
-        elif kind == "feedback":
-            self._s(f"/{vid}/torque/meas").add(rx_ns, t, msg.tau_meas)  # type: ignore[attr-defined]
+        if kind in _BATCHED:
+            q = self._queued.get((vid, kind))
+            if q is None:
+                q = self._queued[(vid, kind)] = []
+                if kind == "truth":
+                    self._has_truth.add(vid)  # the car's pose is the truth's from now on
+            q.append((rx_ns, msg))
         elif kind == "event":
             ev: m.Event = msg  # type: ignore[assignment]
             self.text(f"/{vid}/events", f"[{ev.source}] {ev.text}", ev.level, rx_ns)
-        elif kind == "safety":
-            pass  # state changes arrive as text via text() from the recorder
         elif kind == "cmd_reply":
             cr: m.CommandReply = msg  # type: ignore[assignment]
             self.text(f"/{vid}/events", f"cmd {cr.verb}: {'accepted' if cr.accepted else 'REJECTED'} ({cr.reason})",
                       "info" if cr.accepted else "warn", rx_ns)
+        # safety: state changes arrive as text via text() from the recorder
 
-    def _trail(self, name: str, x: float, y: float) -> None:
+    def _trail(self, name: str, xy: np.ndarray) -> None:
+        """Append points (n x 2) to a trail, skipping those closer than 2 cm to the last kept one."""
         p = self._path.get(name)
         if p is None:
             p = self._path[name] = []
-        # Keep the polyline light: skip points closer than 2 cm to the last one.
-        if p and abs(p[-1][0] - x) < 0.02 and abs(p[-1][1] - y) < 0.02:
-            return
-        p.append((x, y))
+        n0 = len(p)
+        for x, y in xy.tolist():
+            if p and abs(p[-1][0] - x) < 0.02 and abs(p[-1][1] - y) < 0.02:
+                continue
+            p.append((x, y))
         if len(p) > self.trail_points:
             del p[: len(p) - self.trail_points]
-        self._path_dirty.add(name)
+        if len(p) != n0 or n0 >= self.trail_points:
+            self._path_dirty.add(name)
 
     def text(self, path: str, text: str, level: str, rx_ns: int) -> None:
         rr = self.rr
@@ -230,46 +194,94 @@ class RerunView:
             self.flush(now_ns)
 
     def flush(self, now_ns: int = 0) -> None:
-        rr = self.rr
-        rec = self.rec
         self._last_flush_ns = now_ns
         self.flushes += 1
-        for path, s in self._series.items():
-            if not s.rx:
-                continue
-            rx, ag, vals = s.take()
-            idx = [rr.TimeColumn("rx_time", timestamp=np.array(rx, dtype="datetime64[ns]")),
-                   rr.TimeColumn("agent_time", duration=np.array(ag, dtype="timedelta64[ns]"))]
-            n = len(vals)
-            if path.endswith("/world/car"):
-                a = np.asarray(vals, dtype=float)
-                half = 0.5 * a[:, 2]
-                quat = np.stack([np.zeros(n), np.zeros(n), np.sin(half), np.cos(half)], axis=1)  # xyzw
-                trans = np.stack([a[:, 0], a[:, 1], np.zeros(n)], axis=1)
-                rec.send_columns(path, indexes=idx, columns=rr.Transform3D.columns(translation=trans, quaternion=quat))
-            elif path.endswith("/world/car/torque"):
-                tau = np.asarray(vals, dtype=float)  # n x 4
-                vec = np.zeros((n * 4, 3))
-                vec[:, 0] = tau.ravel() * _TORQUE_ARROW_M_PER_NM
-                org = np.tile(np.asarray(_WHEEL_XYZ), (n, 1))
-                cols = rr.Arrows3D.columns(vectors=vec, origins=org).partition([4] * n)
-                rec.send_columns(path, indexes=idx, columns=cols)
-            elif isinstance(vals[0], list):
-                arr = np.asarray(vals, dtype=float)
-                k = arr.shape[1]
-                rec.send_columns(path, indexes=idx, columns=rr.Scalars.columns(scalars=arr.ravel()).partition([k] * n))
-            else:
-                rec.send_columns(path, indexes=idx, columns=rr.Scalars.columns(scalars=np.asarray(vals, dtype=float)))
-        if self._path_dirty:
-            if now_ns:
-                rec.set_time("rx_time", timestamp=np.datetime64(now_ns, "ns"))
-            for name in sorted(self._path_dirty):
-                vid, _, src = name.partition("/")
-                pts = np.asarray(self._path[name], dtype=float)
-                pts3 = np.c_[pts, np.zeros(len(pts))]
-                ent = f"/{vid}/world/path" if src == "truth" else f"/{vid}/world/path_est"
-                rec.log(ent, rr.LineStrips3D([pts3], radii=0.01))
-            self._path_dirty.clear()
+        queued, self._queued = self._queued, {}
+        for (vid, kind), rows in queued.items():
+            rx = np.fromiter((r[0] for r in rows), dtype=np.int64, count=len(rows))
+            ag = np.fromiter((r[1].t_ns for r in rows), dtype=np.int64, count=len(rows))
+            msgs = [r[1] for r in rows]
+            if kind == "state":
+                # None -> NaN: each series sends only its rows with a value
+                a = np.array([(s.r, s.r_est, s.ref.r, s.beta_est, s.beta_int, s.ref.beta, s.u, s.u_est, s.ref.u,
+                               s.X, s.Y, s.psi) for s in msgs], dtype=float)
+                for j, (q, _) in enumerate(_AGENT_SERIES):
+                    self._multi(f"/{vid}/{q}/agent", rx, ag, a[:, 3 * j:3 * j + 3])
+                pose = a[:, 9:12]
+                ok = ~np.isnan(pose).any(axis=1)
+                if ok.any():
+                    self._trail(f"{vid}/est", pose[ok, :2])
+                    if vid not in self._has_truth:
+                        self._pose(f"/{vid}/world/car", rx[ok], ag[ok], pose[ok])
+            elif kind == "truth":
+                self._has_truth.add(vid)
+                a = np.array([(t.r, t.beta, t.u, t.X, t.Y, t.psi) for t in msgs], dtype=float)
+                for j, q in enumerate(("r", "beta", "u")):
+                    self._scalars(f"/{vid}/{q}/truth", rx, ag, a[:, j])
+                self._multi(f"/{vid}/torque/truth", rx, ag, np.array([t.tau for t in msgs], dtype=float))
+                self._pose(f"/{vid}/world/car", rx, ag, a[:, 3:6])
+                self._trail(f"{vid}/truth", a[:, 3:5])
+            elif kind == "torque_cmd":
+                tau = np.array([t.tau for t in msgs], dtype=float)
+                self._multi(f"/{vid}/torque/cmd", rx, ag, tau)
+                self._arrows(f"/{vid}/world/car/torque", rx, ag, tau)
+            elif kind == "feedback":
+                self._multi(f"/{vid}/torque/meas", rx, ag, np.array([f.tau_meas for f in msgs], dtype=float))
+        if self._path_dirty and (now_ns == 0 or now_ns - self._last_trail_ns >= self.trail_interval_ns):
+            self._send_trails(now_ns)
+
+    def _index(self, rx: np.ndarray, ag: np.ndarray) -> list:
+        rr = self.rr
+        return [rr.TimeColumn("rx_time", timestamp=rx.astype("datetime64[ns]")),
+                rr.TimeColumn("agent_time", duration=ag.astype("timedelta64[ns]"))]
+
+    def _scalars(self, path: str, rx: np.ndarray, ag: np.ndarray, v: np.ndarray) -> None:
+        ok = ~np.isnan(v)
+        if not ok.all():
+            if not ok.any():
+                return
+            rx, ag, v = rx[ok], ag[ok], v[ok]
+        self.rec.send_columns(path, indexes=self._index(rx, ag), columns=self.rr.Scalars.columns(scalars=v))
+
+    def _multi(self, path: str, rx: np.ndarray, ag: np.ndarray, arr: np.ndarray) -> None:
+        """n x k values as k series of one entity (NaN: no value, a gap in that series)."""
+        ok = ~np.isnan(arr).all(axis=1)
+        if not ok.all():
+            if not ok.any():
+                return
+            rx, ag, arr = rx[ok], ag[ok], arr[ok]
+        n, k = arr.shape
+        cols = self.rr.Scalars.columns(scalars=arr.ravel()).partition([k] * n)
+        self.rec.send_columns(path, indexes=self._index(rx, ag), columns=cols)
+
+    def _pose(self, path: str, rx: np.ndarray, ag: np.ndarray, xypsi: np.ndarray) -> None:
+        n = len(xypsi)
+        half = 0.5 * xypsi[:, 2]
+        quat = np.stack([np.zeros(n), np.zeros(n), np.sin(half), np.cos(half)], axis=1)  # xyzw
+        trans = np.stack([xypsi[:, 0], xypsi[:, 1], np.zeros(n)], axis=1)
+        self.rec.send_columns(path, indexes=self._index(rx, ag),
+                              columns=self.rr.Transform3D.columns(translation=trans, quaternion=quat))
+
+    def _arrows(self, path: str, rx: np.ndarray, ag: np.ndarray, tau: np.ndarray) -> None:
+        n = len(tau)
+        vec = np.zeros((n * 4, 3))
+        vec[:, 0] = tau.ravel() * _TORQUE_ARROW_M_PER_NM
+        org = np.tile(np.asarray(_WHEEL_XYZ), (n, 1))
+        cols = self.rr.Arrows3D.columns(vectors=vec, origins=org).partition([4] * n)
+        self.rec.send_columns(path, indexes=self._index(rx, ag), columns=cols)
+
+    def _send_trails(self, now_ns: int) -> None:
+        rr, rec = self.rr, self.rec
+        self._last_trail_ns = now_ns
+        if now_ns:
+            rec.set_time("rx_time", timestamp=np.datetime64(now_ns, "ns"))
+        for name in sorted(self._path_dirty):
+            vid, _, src = name.partition("/")
+            pts = np.asarray(self._path[name], dtype=float)
+            pts3 = np.c_[pts, np.zeros(len(pts))]
+            ent = f"/{vid}/world/path" if src == "truth" else f"/{vid}/world/path_est"
+            rec.log(ent, rr.LineStrips3D([pts3], radii=0.01))
+        self._path_dirty.clear()
 
     def close(self) -> None:
         try:

@@ -189,17 +189,18 @@ class McapLogWriter:
         return data, log_time, pub
 
     def write_encoded(self, topic: str, schema_name: str, data: bytes, log_time_ns: int, sequence: int = 0,
-                      schema: Union[dict, bytes, str, None] = None) -> None:
-        """write(topic, schema_name, schema, data, log_time_ns, sequence=sequence) for encoded JSON bytes.
+                      schema: Union[dict, bytes, str, None] = None, publish_time_ns: Optional[int] = None) -> None:
+        """write(topic, schema_name, schema, data, log_time_ns, publish_time_ns, sequence) for encoded JSON bytes.
 
         The logging hot path: no type dispatch for the common case (bytes,
-        an int time); anything else goes through write()'s checks.
+        int times); anything else goes through write()'s checks.
         """
-        if data.__class__ is bytes and log_time_ns.__class__ is int and log_time_ns >= 0:
+        if (data.__class__ is bytes and log_time_ns.__class__ is int and log_time_ns >= 0
+                and (publish_time_ns is None or publish_time_ns.__class__ is int)):
             with self._lock:
-                self._put(topic, schema_name, schema, ((data, log_time_ns, sequence),))
+                self._put(topic, schema_name, schema, ((data, log_time_ns, sequence),), publish_time_ns)
         else:
-            self.write(topic, schema_name, schema, data, log_time_ns, None, sequence)
+            self.write(topic, schema_name, schema, data, log_time_ns, publish_time_ns, sequence)
 
     def write_batch(self, topic: str, schema_name: str, items: Iterable[tuple[bytes, int, int]],
                     schema: Union[dict, bytes, str, None] = None) -> None:

@@ -334,7 +334,7 @@ def test_record_commands_and_report_against_a_fake_agent(tmp_path):
     rerun_bin = Path(sys.executable).with_name("rerun")
     printed = subprocess.run([str(rerun_bin), "rrd", "print", str(rrd)], capture_output=True, text=True, timeout=60)
     assert printed.returncode == 0
-    for entity in ("/car0/r/meas", "/car0/beta/truth", "/car0/beta/est", "/car0/beta/int", "/car0/u/truth",
+    for entity in ("/car0/r/agent", "/car0/beta/truth", "/car0/beta/agent", "/car0/u/agent", "/car0/u/truth",
                    "/car0/torque/cmd", "/car0/world/car", "/car0/world/car/torque", "/car0/world/path"):
         assert f"- {entity} -" in printed.stdout, entity
 
