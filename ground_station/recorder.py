@@ -6,16 +6,17 @@ session when full, so nothing slow may run in a Zenoh callback):
     Zenoh rx thread -> RingChannel per subscription (Rust side, no GIL needed: a Python
         thread that is not scheduled for a while never stalls the session; on overflow the
         oldest samples go, which shows as seq gaps)
-    one drain thread per subscription -> Recorder._on_sample:
-        key, payload bytes, receive time -> bounded SimpleQueue (full: drop + count per key)
+    one drain thread per subscription -> Recorder._enqueue, a batch per wake-up (RecorderConfig.batch_s):
+        [(key, payload bytes, receive time)] -> SimpleQueue bounded in messages (full: drop + count per key)
     writer thread -> LogSink.handle:
         validating decode (undecodable: counted + an event, never written)
         -> seq-gap accounting -> MCAP write of the raw payload bytes
         -> derived Foxglove messages (PoseInFrame, Log) -> Rerun buffers
 
-MCAP log_time is the ground station's receive clock (wall-clock anchored,
-monotonic: time.time_ns() at start + monotonic offset, clamped so the file is
-in log-time order across topics); publish_time is the sender's t_ns, the
+MCAP log_time is the ground station's receive clock, read once per batch (so
+within batch_s of the sample's arrival; wall-clock anchored, monotonic:
+time.time_ns() at start + monotonic offset, clamped so the file is in
+log-time order across topics); publish_time is the sender's t_ns, the
 MCAP sequence its seq.
 
 Topics: every Zenoh key as-is (drift/<v>/telemetry/<stream>, hil/<v>/truth,
@@ -296,6 +297,7 @@ class RecorderConfig:
     ring_size: int = 65_536  # per subscription, Rust side
     sender: str = field(default_factory=default_sender)
     status_interval_s: float = 0.0
+    batch_s: float = 0.005  # a drain thread gathers this long after a batch's first sample (0: no wait)
 
     @property
     def all_vehicles(self) -> bool:
@@ -303,6 +305,7 @@ class RecorderConfig:
 
 
 _STOP = object()
+_BATCH = object()  # a queue item's tag: a batch of received samples
 
 
 class Recorder:
@@ -321,6 +324,8 @@ class Recorder:
         self._clock = sink.clock
         self._q: "queue.SimpleQueue[Any]" = queue.SimpleQueue()
         self._cap = cfg.queue_size
+        self._backlog = 0  # messages queued for the writer (bounded by queue_size)
+        self._backlog_lock = threading.Lock()
         self.gs_dropped: dict[str, int] = {}
         self.received = 0
         self.queue_high_water = 0
@@ -357,8 +362,12 @@ class Recorder:
     # Zenoh side: enqueue only
 
     def _drain(self, sub: Any, drained: threading.Event) -> None:
-        """Move samples from the subscription's ring into the writer's queue.
+        """Move samples from the subscription's ring into the writer's queue, in batches.
 
+        After the first sample of a batch the thread waits batch_s and then
+        takes everything the ring holds: one wake-up and one queue put per
+        batch (<= 1/batch_s per subscription) instead of one thread handoff
+        per message; the receive time is taken when a batch is collected.
         Undeclaring a subscriber deletes its ring with whatever is still in
         it, so stop() first sets _closing: the next sample received makes this
         thread empty the ring without blocking and say so; a thread still
@@ -366,30 +375,49 @@ class Recorder:
         """
         handler = sub.handler
         recv, try_recv = handler.recv, handler.try_recv
-        on_sample = self._on_sample
         closing = self._closing
+        wait = self.cfg.batch_s
+        sleep = time.sleep
         try:
             while True:
-                on_sample(recv())
+                first = recv()
+                if wait > 0 and not closing.is_set():
+                    sleep(wait)
+                batch = [first]
+                while True:
+                    sample = try_recv()
+                    if sample is None:
+                        break
+                    batch.append(sample)
+                self._enqueue(batch)
                 if closing.is_set():
                     while True:
                         sample = try_recv()
                         if sample is None:
                             drained.set()
                             return
-                        on_sample(sample)
+                        self._enqueue([sample])
         except Exception:  # the ring was closed: subscriber undeclared, or the session closed
             return
 
-    def _on_sample(self, sample: Any) -> None:
-        key = str(sample.key_expr)
-        depth = self._q.qsize()
-        if depth >= self._cap:
-            self.gs_dropped[key] = self.gs_dropped.get(key, 0) + 1
-            return
-        if depth > self.queue_high_water:
-            self.queue_high_water = depth
-        self._q.put((key, sample.payload.to_bytes(), self._clock()))
+    def _enqueue(self, samples: list) -> None:
+        """Samples -> one (_BATCH, [(key, payload, rx)...], n) queue item; beyond queue_size messages: drop + count."""
+        rx = self._clock()
+        with self._backlog_lock:
+            room = self._cap - self._backlog
+            n = len(samples)
+            if n > room:
+                for sample in samples[max(room, 0):]:
+                    key = str(sample.key_expr)
+                    self.gs_dropped[key] = self.gs_dropped.get(key, 0) + 1
+                samples = samples[:max(room, 0)]
+                n = len(samples)
+            if not n:
+                return
+            self._backlog += n
+            if self._backlog > self.queue_high_water:
+                self.queue_high_water = self._backlog
+        self._q.put((_BATCH, [(str(s.key_expr), s.payload.to_bytes(), rx) for s in samples], n))
 
     def _on_liveliness(self, sample: Any) -> None:
         try:
@@ -451,13 +479,16 @@ class Recorder:
             if item is _STOP or self._abort:
                 break
             if item is not None:
-                key, payload, rx = item
-                if key is not None:
-                    self.received += 1
-                    try:
-                        handle(key, payload, rx)
-                    except Exception as e:  # never let one bad message end the recording
-                        self.sink.event("error", f"recorder error on {key}: {type(e).__name__}: {e}", rx)
+                tag, payload, rx = item
+                if tag is _BATCH:
+                    for key, data, t in payload:
+                        self.received += 1
+                        try:
+                            handle(key, data, t)
+                        except Exception as e:  # never let one bad message end the recording
+                            self.sink.event("error", f"recorder error on {key}: {type(e).__name__}: {e}", t)
+                    with self._backlog_lock:
+                        self._backlog -= rx  # rx: the batch's message count
                 else:
                     self.sink.agent_presence(*payload)
             now = time.monotonic()
@@ -519,5 +550,5 @@ class Recorder:
             "drained": drained,
         }
         if not drained:
-            extra["undrained"] = self._q.qsize()
+            extra["undrained"] = self._backlog
         return self.sink.finish(extra)
