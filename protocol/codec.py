@@ -156,7 +156,7 @@ class NullPlan:
 
     def __init__(self, info: Any):
         self.info = info
-        nullable, self.floats, self.lists = [], [], []
+        nullable, self.inf_fields, self.lists = [], [], []
         self.walk = False
         simple = (_mi.FloatType, _mi.IntType, _mi.StrType, _mi.BoolType, _mi.LiteralType)
         omits = info.cls.__struct_config__.omit_defaults
@@ -165,8 +165,7 @@ class NullPlan:
             if null and isinstance(t, simple):
                 if not (omits and f.default is None):  # a None left out of the JSON is no null token
                     nullable.append(f.name)
-                if isinstance(t, _mi.FloatType):
-                    self.floats.append(f.name)
+                self.inf_fields.append(f.name)  # whatever its type says, an inf put there is written as null
             elif isinstance(t, _mi.ListType) and isinstance(_nullable(t.item_type)[0], simple):
                 if _nullable(t.item_type)[1]:
                     self.lists.append(f.name)
@@ -198,7 +197,7 @@ class NullPlan:
             decoder.decode(data)
         except msgspec.ValidationError:
             return check_value(self.info, msg)  # names the field (None: a bound, which decode checks)
-        vals = [getattr(msg, n) for n in self.floats]
+        vals = [getattr(msg, n) for n in self.inf_fields]
         for n in self.lists:
             vals.extend(getattr(msg, n))
         return check_value(self.info, msg) if (_INF in vals or -_INF in vals) else None

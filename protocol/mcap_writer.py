@@ -228,8 +228,16 @@ class McapLogWriter:
         entry = self._channels.get(topic)
         if entry is not None and entry[1] != schema_name:
             raise McapLogError(f"{topic}: already registered with schema {entry[1]!r}, not {schema_name!r}")
-        fast = self._fast
-        now = self._now
+        if self._fast is None:
+            self._put_plain(topic, schema_name, schema, items, pub, entry)
+            return
+        # One clock read per call: every message of a batch is checked against it, which ends chunks
+        # where per-message reads would whenever the clock does not move within a call (a lockstep run).
+        t_now = self._now()
+        limit, interval = self.chunk_size_bytes, self.max_chunk_interval_s
+        pack = _MESSAGE_HEAD.pack
+        buf, recs_by, recs = self._buf, self._recs, None
+        cid = entry[0] if entry is not None else -1
         for data, log_time, sequence in items:
             if data.__class__ is bytes and log_time.__class__ is int and log_time >= 0:
                 p = log_time if pub is None else pub
@@ -237,34 +245,54 @@ class McapLogWriter:
                 data, log_time, p = self._coerce(topic, data, log_time, pub)
             if entry is None:  # registered at its first message, as before (the records sit in the chunk)
                 entry = self._register(topic, schema_name, schema)
-            cid = entry[0]
+                cid = entry[0]
+            if recs is None:
+                recs = recs_by.get(cid)
+                if recs is None:
+                    recs = recs_by[cid] = []
+                    self._fast[1].message_indices[cid] = _PackedMessageIndex(channel_id=cid, records=recs)
             n = self._chunk_messages
             if n == 0:
-                self._chunk_opened = now()
+                self._chunk_opened = t_now
+                self._tmin = self._tmax = log_time
+            elif log_time < self._tmin:
+                self._tmin = log_time
+            elif log_time > self._tmax:
+                self._tmax = log_time
             try:
-                if fast is not None:
-                    head = _MESSAGE_HEAD.pack(_OP_MESSAGE, 22 + len(data), cid, sequence & 0xFFFFFFFF, log_time, p)
-                    recs = self._recs.get(cid)
-                    if recs is None:
-                        recs = self._recs[cid] = []
-                        fast[1].message_indices[cid] = _PackedMessageIndex(channel_id=cid, records=recs)
-                    if n == 0:
-                        self._tmin = self._tmax = log_time
-                    elif log_time < self._tmin:
-                        self._tmin = log_time
-                    elif log_time > self._tmax:
-                        self._tmax = log_time
-                    buf = self._buf
-                    recs.append((log_time, buf.tell()))
-                    buf.write(head)
-                    buf.write(data)
-                else:
-                    self._w.add_message(cid, log_time, data, p, sequence & 0xFFFFFFFF)
+                recs.append((log_time, buf.tell()))
+                buf.write(pack(_OP_MESSAGE, 22 + len(data), cid, sequence & 0xFFFFFFFF, log_time, p))
+                buf.write(data)
             except Exception as e:  # pragma: no cover - I/O failure
                 self._error = e
                 raise
             self.message_count += 1
             self._chunk_messages = n + 1
+            size = self._chunk_bytes = self._chunk_bytes + len(data) + _MESSAGE_OVERHEAD
+            if size >= limit or t_now - self._chunk_opened >= interval:
+                self._end_chunk()
+                buf, recs_by, recs = self._buf, self._recs, None  # a fresh chunk buffer and index
+
+    def _put_plain(self, topic: str, schema_name: str, schema: Union[dict, bytes, str, None],
+                   items: Iterable[tuple[Any, Any, int]], pub: Optional[int], entry: Optional[tuple[int, str]]) -> None:
+        """_put through mcap's public Writer.add_message (fast_path = False)."""
+        now = self._now
+        for data, log_time, sequence in items:
+            if data.__class__ is bytes and log_time.__class__ is int and log_time >= 0:
+                p = log_time if pub is None else pub
+            else:
+                data, log_time, p = self._coerce(topic, data, log_time, pub)
+            if entry is None:
+                entry = self._register(topic, schema_name, schema)
+            if self._chunk_messages == 0:
+                self._chunk_opened = now()
+            try:
+                self._w.add_message(entry[0], log_time, data, p, sequence & 0xFFFFFFFF)
+            except Exception as e:  # pragma: no cover - I/O failure
+                self._error = e
+                raise
+            self.message_count += 1
+            self._chunk_messages += 1
             self._chunk_bytes += len(data) + _MESSAGE_OVERHEAD
             if self._chunk_bytes >= self.chunk_size_bytes or now() - self._chunk_opened >= self.max_chunk_interval_s:
                 self._end_chunk()

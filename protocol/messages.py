@@ -353,9 +353,24 @@ class CanFrame(Message):
         return bytes.fromhex(self.data)
 
 
+class _FrameWire(msgspec.Struct, omit_defaults=True):
+    """CanFrame's wire layout for a standard data frame (ext and rtr false: left out), without its checks."""
+
+    t_ns: int
+    seq: int
+    id: int
+    dlc: int
+    data: str
+    dir: str
+    err: bool = False
+
+
 def can_frame_json(t_ns: int, seq: int, arbitration_id: int, data: bytes, direction: str, err: bool = False) -> bytes:
-    """CanFrame(...).encode() for a data frame (the HIL run log's and black box's per-frame call)."""
-    return encode_json(CanFrame(t_ns, seq, arbitration_id, len(data), data.hex(), direction, err=err))
+    """CanFrame(...).encode() for a standard data frame from the bus, built without CanFrame's checks.
+
+    The HIL run log's and the black box's per-frame call (~3,200 frames per
+    second); tests check the bytes equal CanFrame's."""
+    return encode_json(_FrameWire(t_ns, seq, arbitration_id, len(data), data.hex(), direction, err))
 
 
 # --- JSON Schemas ---------------------------------------------------------
