@@ -45,7 +45,7 @@ class RunLog:
 
     The per-period records are encoded straight to bytes (Message.json_bytes,
     pose_in_frame_json, can_frame_json: the same bytes as the messages'
-    checked encoders) and CAN frames are written in batches: held until the
+    encode()) and CAN frames are written in batches: held until the
     next other record or clock change (truth), so they land in the file in
     the same order and at the same clock value, hence the same chunks.
     """
@@ -99,8 +99,7 @@ class RunLog:
         self.t_s = t_ns * 1e-9
         seq = self.seq(self.k_truth)
         X, Y, psi, u, v = x[0], x[1], x[2], x[3], x[4]
-        # x[6:10] and tau_cmd as they come: a list or tuple is encoded as is, anything else (a numpy
-        # array, an iterable) takes the checked path, which turns it into the same list
+        # x[6:10] and tau_cmd as they come: msgspec writes a list or tuple as is, a numpy array through its tolist()
         data = msg.HilTruth.json_bytes(t_ns, seq, X, Y, psi, u, v, x[5], math.atan2(v, u), x[6:10], tau_cmd)
         w = self.w
         w.write_encoded(self.k_truth, "drift.HilTruth", data, t_ns, seq, msg.HilTruth.schema_json)

@@ -43,7 +43,7 @@ def run_sim(scenario: str, out: str, seed: int = 0, noise: bool = True, vehicle_
         t_ns = int(round(rec.t * 1e9))
         log.truth(t_ns, rec.x, rec.tau_cmd)
         u, b, r = rec.ref
-        # the bytes of State(...).encode() / TorqueCmd(...).encode(), without building the messages
+        # the bytes of State(...).encode() / TorqueCmd(...).encode()
         seq = log.seq("state")
         log.telemetry_json(State, state_json(t_ns, seq, rec.phase, Ref(u, b, r), rec.u_m, rec.r_m, None, None, None,
                                              None, None, None, None, None, None, "running"), t_ns, seq)
