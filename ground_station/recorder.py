@@ -6,7 +6,7 @@ session when full, so nothing slow may run in a Zenoh callback):
     Zenoh rx thread -> RingChannel per subscription (Rust side, no GIL needed: a Python
         thread that is not scheduled for a while never stalls the session; on overflow the
         oldest samples go, which shows as seq gaps)
-    one drain thread polling every ring each RecorderConfig.batch_s -> Recorder._enqueue, a batch per ring:
+    one drain thread per subscription -> Recorder._enqueue, a batch per wake-up (RecorderConfig.batch_s):
         [(key, payload bytes, receive time)] -> SimpleQueue bounded in messages (full: drop + count per key)
     writer thread -> LogSink.handle:
         validating decode (undecodable: counted + an event, never written)
@@ -297,7 +297,7 @@ class RecorderConfig:
     ring_size: int = 65_536  # per subscription, Rust side
     sender: str = field(default_factory=default_sender)
     status_interval_s: float = 0.0
-    batch_s: float = 0.005  # the drain thread polls the subscription rings this often
+    batch_s: float = 0.005  # a drain thread gathers this long after a batch's first sample (0: no wait)
 
     @property
     def all_vehicles(self) -> bool:
@@ -344,11 +344,12 @@ class Recorder:
         self._drains: list[tuple[threading.Thread, threading.Event]] = []
         self._subs: list[Any] = []
         for kexpr in self.subscriptions:
-            self._subs.append(session.declare_subscriber(kexpr, zenoh.handlers.RingChannel(cfg.ring_size)))
-        ev = threading.Event()
-        th = threading.Thread(target=self._drain, args=(self._subs, ev), name="gs-drain", daemon=True)
-        th.start()
-        self._drains.append((th, ev))
+            sub = session.declare_subscriber(kexpr, zenoh.handlers.RingChannel(cfg.ring_size))
+            self._subs.append(sub)
+            ev = threading.Event()
+            th = threading.Thread(target=self._drain, args=(sub, ev), name=f"gs-drain {kexpr}", daemon=True)
+            th.start()
+            self._drains.append((th, ev))
         agent_keys = f"drift/{vid or '*'}/alive/agent"
         self._decl.append(session.liveliness().declare_subscriber(agent_keys, self._on_liveliness, history=True))
         self._hb_thread: Optional[threading.Thread] = None
@@ -360,38 +361,43 @@ class Recorder:
 
     # Zenoh side: enqueue only
 
-    def _drain(self, subs: list, drained: threading.Event) -> None:
-        """Move samples from the subscriptions' rings into the writer's queue, in batches.
+    def _drain(self, sub: Any, drained: threading.Event) -> None:
+        """Move samples from the subscription's ring into the writer's queue, in batches.
 
-        One thread polls every ring each batch_s: one wake-up and at most one
-        queue put per ring and poll, instead of a thread handoff per message
-        (the rings, on the Rust side, hold what arrives meanwhile; the
-        receive time is read when a batch is collected). Undeclaring a
-        subscriber deletes its ring with whatever is still in it, so stop()
-        first sets _closing: this thread then empties every ring once more
-        and says so before the subscribers go.
+        After the first sample of a batch the thread waits batch_s and then
+        takes everything the ring holds: one wake-up and one queue put per
+        batch (<= 1/batch_s per subscription) instead of one thread handoff
+        per message; the receive time is taken when a batch is collected.
+        Undeclaring a subscriber deletes its ring with whatever is still in
+        it, so stop() first sets _closing: the next sample received makes this
+        thread empty the ring without blocking and say so; a thread still
+        blocked on an empty ring is ended by the undeclare, losing nothing.
         """
-        rings = [sub.handler.try_recv for sub in subs]
+        handler = sub.handler
+        recv, try_recv = handler.recv, handler.try_recv
         closing = self._closing
-        wait = self.cfg.batch_s if self.cfg.batch_s > 0 else 0.001
-        enqueue = self._enqueue
+        wait = self.cfg.batch_s
+        sleep = time.sleep
         try:
             while True:
-                last = closing.is_set()
-                for try_recv in rings:
-                    batch = []
+                first = recv()
+                if wait > 0 and not closing.is_set():
+                    sleep(wait)
+                batch = [first]
+                while True:
+                    sample = try_recv()
+                    if sample is None:
+                        break
+                    batch.append(sample)
+                self._enqueue(batch)
+                if closing.is_set():
                     while True:
                         sample = try_recv()
                         if sample is None:
-                            break
-                        batch.append(sample)
-                    if batch:
-                        enqueue(batch)
-                if last:
-                    drained.set()
-                    return
-                closing.wait(wait)
-        except Exception:  # a ring was closed: subscriber undeclared, or the session closed
+                            drained.set()
+                            return
+                        self._enqueue([sample])
+        except Exception:  # the ring was closed: subscriber undeclared, or the session closed
             return
 
     def _enqueue(self, samples: list) -> None:
