@@ -19,14 +19,11 @@ from typing import Any, Optional, Sequence
 
 from . import stop_phase, sysid
 from .stop_phase import StopParams, StopState
+from .sat import sat
 
 Vec4 = tuple[float, float, float, float]
 
 PHASES = ("idle", "accelerate", "pulse", "hold", "stop", "sysid")
-
-
-def _sat(x: float, lim: float) -> float:
-    return lim if x > lim else (-lim if x < -lim else x)
 
 
 @dataclass(frozen=True)
@@ -169,7 +166,7 @@ def _raw_command(cp: ControllerParams, seg: Segment, s: ControllerState, m: Meas
         t = cp.acc_kp * e + cp.acc_ki * z
         if abs(t) > cp.acc_tau_max:  # saturated: do not integrate (anti-windup)
             z = s.z_u
-            t = _sat(cp.acc_kp * e + cp.acc_ki * z, cp.acc_tau_max)
+            t = sat(cp.acc_kp * e + cp.acc_ki * z, cp.acc_tau_max)
         return (t, t, t, t), z, 0.0
     if seg.kind == "pulse":
         pl = seg.pulse or cp.pulse
@@ -183,12 +180,12 @@ def _raw_command(cp: ControllerParams, seg: Segment, s: ControllerState, m: Meas
             # beta too large in magnitude (more negative for r>0) -> ask for more yaw rate
             e_r += g.kp_beta * (seg.beta - m.beta) * (-1.0 if seg.r > 0 else 1.0)
         zu_max, zr_max = g.z_bounds()
-        z_u = _sat(s.z_u + e_u * dt, zu_max)
-        z_r = _sat(s.z_r + e_r * dt, zr_max)
+        z_u = sat(s.z_u + e_u * dt, zu_max)
+        z_r = sat(s.z_r + e_r * dt, zr_max)
         du = 0.0 if math.isnan(s.u_prev) else (m.u - s.u_prev) / dt
         dr = 0.0 if math.isnan(s.r_prev) else (m.r - s.r_prev) / dt
-        d_u = _sat(g.kp_u * e_u + g.ki_u * z_u - g.kd_u * du, g.tau_u_bar)
-        d_r = _sat(g.kp_r * e_r + g.ki_r * z_r - g.kd_r * dr, g.tau_r_bar)
+        d_u = sat(g.kp_u * e_u + g.ki_u * z_u - g.kd_u * du, g.tau_u_bar)
+        d_r = sat(g.kp_r * e_r + g.ki_r * z_r - g.kd_r * dr, g.tau_r_bar)
         raw = tuple(seg.tau_star[i] + seg.w_u[i] * d_u + seg.w_r[i] * d_r for i in range(4))
         return raw, z_u, z_r
     if seg.kind == "sysid":
@@ -224,7 +221,7 @@ advance = _advance  # public for vehicle_agent.robust_hold, which shares the pha
 def limit(cp: ControllerParams, tau_c: Vec4, raw: Sequence[float], dt: float) -> Vec4:
     """The command from a raw request: magnitude limit, then slew limit (eqs. command_*_limit)."""
     delta = cp.slew * dt
-    return tuple(tau_c[i] + _sat(_sat(raw[i], cp.tau_max) - tau_c[i], delta) for i in range(4))
+    return tuple(tau_c[i] + sat(sat(raw[i], cp.tau_max) - tau_c[i], delta) for i in range(4))
 
 
 def step(cp: ControllerParams, plan: Plan, s: ControllerState, m: Measurement, dt: float):

@@ -16,12 +16,9 @@ from typing import Sequence
 import numpy as np
 
 from .params import VehicleParams
+from .sat import sat
 
 N_STATE = 10
-
-
-def _sat(x: float, lim: float) -> float:
-    return lim if x > lim else (-lim if x < -lim else x)
 
 
 def tire_forces(p: VehicleParams, u: float, v: float, r: float, tau: Sequence[float]):
@@ -35,10 +32,10 @@ def tire_forces(p: VehicleParams, u: float, v: float, r: float, tau: Sequence[fl
         ui = u - r * yi
         vi = v + r * xi
         alpha = math.atan2(vi, max(abs(ui), p.v_eps))
-        Fx = _sat(tau[i] / p.Rw, fxmax)
+        Fx = sat(tau[i] / p.Rw, fxmax)
         cap = math.sqrt(max(fmax * fmax - Fx * Fx, 0.0))
         fx[i] = Fx
-        fy[i] = _sat(-p.C_alpha * alpha, cap)
+        fy[i] = sat(-p.C_alpha * alpha, cap)
     return fx, fy
 
 
@@ -67,8 +64,8 @@ def body_accel(p: VehicleParams, u: float, v: float, r: float, tau: Sequence[flo
 
 def motor_rate(p: VehicleParams, tau: float, tau_cmd: float) -> float:
     """First-order motor lag with rate limit; the command is clipped to tau_max."""
-    tc = _sat(tau_cmd, p.tau_max)
-    return _sat((tc - tau) / p.T_m, p.taudot_max)
+    tc = sat(tau_cmd, p.tau_max)
+    return sat((tc - tau) / p.T_m, p.taudot_max)
 
 
 def derivatives(p: VehicleParams, x: Sequence[float], tau_cmd: Sequence[float]) -> list[float]:
@@ -93,7 +90,7 @@ def rk4_step(p: VehicleParams, x: Sequence[float], tau_cmd: Sequence[float], dt:
     k4 = derivatives(p, [xi + dt * ki for xi, ki in zip(x, k3)], tau_cmd)
     out = [xi + dt / 6.0 * (a + 2.0 * b + 2.0 * c + d) for xi, a, b, c, d in zip(x, k1, k2, k3, k4)]
     for i in range(6, 10):
-        out[i] = _sat(out[i], p.tau_max)
+        out[i] = sat(out[i], p.tau_max)
     return out
 
 

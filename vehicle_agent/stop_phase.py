@@ -34,12 +34,10 @@ import math
 from dataclasses import dataclass, fields, replace
 from typing import Optional
 
+from .sat import sat
+
 Vec4 = tuple[float, float, float, float]
 SUB_PHASES = ("recover", "brake", "rest", "idle")
-
-
-def _sat(x: float, lim: float) -> float:
-    return lim if x > lim else (-lim if x < -lim else x)
 
 
 @dataclass(frozen=True)
@@ -151,17 +149,17 @@ def step(sp: StopParams, s: Optional[StopState], u: float, r: float, beta: float
     e_u, e_r = ref - u, -r
     zu_max = sp.zi_u_bar / sp.ki_u if sp.ki_u > 0 else 0.0
     zr_max = sp.zi_r_bar / sp.ki_r if sp.ki_r > 0 else 0.0
-    z_r = _sat(s.z_r + e_r * dt, zr_max)
+    z_r = sat(s.z_r + e_r * dt, zr_max)
     if s.sub == "recover":
-        z_u = _sat(s.z_u + e_u * dt, zu_max)
-        d_u = _sat(sp.kp_u * e_u + sp.ki_u * z_u, sp.tau_u_bar)
-        d_r = _sat(sp.kp_r * e_r + sp.ki_r * z_r, sp.tau_r_bar)
+        z_u = sat(s.z_u + e_u * dt, zu_max)
+        d_u = sat(sp.kp_u * e_u + sp.ki_u * z_u, sp.tau_u_bar)
+        d_r = sat(sp.kp_r * e_r + sp.ki_r * z_r, sp.tau_r_bar)
     else:
         # every term opposes the motion and vanishes with it: braking never reverses the car
         fade = min(abs(u) / sp.fade_u, 1.0)
-        z_u = _sat(s.z_u + e_u * dt, zu_max) if ref > 0.0 else 0.0  # no integrator on the final approach
+        z_u = sat(s.z_u + e_u * dt, zu_max) if ref > 0.0 else 0.0  # no integrator on the final approach
         a_ff = -sp.decel * math.copysign(fade, u)
-        d_u = sp.mass_rw * a_ff + fade * _sat(sp.kp_u * e_u + sp.ki_u * z_u, sp.tau_u_bar)
-        d_r = fade * _sat(sp.kp_r * e_r + sp.ki_r * z_r, sp.tau_r_bar)
+        d_u = sp.mass_rw * a_ff + fade * sat(sp.kp_u * e_u + sp.ki_u * z_u, sp.tau_u_bar)
+        d_r = fade * sat(sp.kp_r * e_r + sp.ki_r * z_r, sp.tau_r_bar)
     raw = tuple(sp.w_u[i] * d_u + sp.w_r[i] * d_r for i in range(4))
     return replace(s, t=s.t + dt, z_u=z_u, z_r=z_r, ref=ref), raw

@@ -30,6 +30,8 @@ import math
 from dataclasses import dataclass, fields
 from typing import Any, Sequence
 
+from .sat import sat
+
 Vec4 = tuple[float, float, float, float]
 
 YAW_ACC_TAU = 0.03  # s, low-pass of the yaw acceleration a drift pulse's switch looks ahead with
@@ -39,10 +41,6 @@ BLOCKS = ("straight", "steps", "chirp", "drift", "brake")
 
 class SysidError(ValueError):
     """The [sysid] table of the controller parameter file is unusable."""
-
-
-def _sat(x: float, lim: float) -> float:
-    return lim if x > lim else (-lim if x < -lim else x)
 
 
 @dataclass(frozen=True)
@@ -91,7 +89,7 @@ def _speed_pi(sp: SpeedLoop, u_ref: float, u: float, z: float, dt: float) -> tup
     c = sp.kp * e + sp.ki * zn
     if abs(c) > sp.c_max:  # saturated: do not integrate (anti-windup)
         zn = z
-        c = _sat(sp.kp * e + sp.ki * zn, sp.c_max)
+        c = sat(sp.kp * e + sp.ki * zn, sp.c_max)
     return c, zn
 
 
@@ -136,7 +134,7 @@ def command(seg: Any, s: Any, m: Any, dt: float) -> tuple[Vec4, float, float]:
         phase = 2.0 * math.pi * (pr.f0 * t + 0.5 * (pr.f1 - pr.f0) * t * t / dur)
         d = pr.amp * math.sin(phase)
     elif kind == "recover":
-        d = _sat(-pr.k_r * m.r, pr.amp)
+        d = sat(-pr.k_r * m.r, pr.amp)
         return _diff(c, d), z, 0.0
     else:
         raise SysidError(f"unknown sysid program {kind!r}; known: {', '.join(PROGRAMS)}")

@@ -27,15 +27,13 @@ from vehicle_agent.safety.limits import SafetyLimits
 from vehicle_agent.safety.states import T_EPS, TAU_EPS, ZERO4, Vec4
 
 
-def clamp(x: float, m: float) -> float:
-    return m if x > m else (-m if x < -m else x)
 
 
 def rate_limited(prev: Vec4, req: Vec4, dt: float, lim: SafetyLimits) -> Vec4:
     d = lim.rate_max * dt
     m = lim.tau_max
     out = []
-    for p, q in zip(prev, req):  # clamp(p + clamp(clamp(q, m) - p, d), m), written out
+    for p, q in zip(prev, req):  # sat(p + sat(sat(q, m) - p, d), m), written out (vehicle_agent.sat)
         target = m if q > m else (-m if q < -m else q)
         x = target - p
         x = p + (d if x > d else (-d if x < -d else x))
