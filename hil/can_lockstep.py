@@ -153,7 +153,6 @@ class LockstepRun:
                                        controller_file=rc.controller_file, safety_file=rc.safety_file),
                            self.io, self.link, self.clock)
         self.progress = progress
-        self.states: list[msg.State] = []
         self.heartbeat = True  # the scenario's ground-station heartbeat (link-loss turns it off)
         self.agent_alive = True  # agent-stall: the agent process stops stepping (hung, or killed)
         from .faults import FaultInjector

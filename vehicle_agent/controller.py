@@ -196,16 +196,13 @@ def _raw_command(cp: ControllerParams, seg: Segment, s: ControllerState, m: Meas
 def _advance(plan: Plan, cp: ControllerParams, s: ControllerState, m: Measurement) -> ControllerState:
     """Phase transitions, evaluated before the command of this step."""
     seg = plan.segments[s.seg]
-    nxt = False
-    if seg.kind == "accelerate":
-        nxt = s.t_seg >= seg.duration
-    elif seg.kind == "pulse":
+    if seg.kind == "pulse":
         nxt = s.t_seg >= seg.duration or (m.r * math.copysign(1.0, seg.r) >= (seg.pulse or cp.pulse).switch_r)
     elif seg.kind == "stop":  # the stop law ends itself at rest; the duration is its bound
         nxt = s.t_seg >= seg.duration or (s.stop is not None and s.stop.sub == "idle")
     elif seg.kind == "sysid":
         nxt = s.t_seg >= seg.duration or sysid.finished(seg, s, m)
-    else:
+    else:  # accelerate, hold: their duration
         nxt = s.t_seg >= seg.duration
     if not nxt:
         return s
