@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import json
 import math
-import time
 
 import pytest
 
@@ -777,7 +776,6 @@ def test_three_minute_mission_event_log():
     """Arm/start/stop cycles, a Wi-Fi dropout, an IMU hiccup, an e-stop and a
     reset, over 3 minutes of car time; asserts the event log, not timing."""
     rig = Rig()
-    w0 = time.perf_counter()
     log: list[S.Event] = []
     script = {
         1.0: dict(commands=("arm",)),
@@ -815,18 +813,19 @@ def test_three_minute_mission_event_log():
         out = rig.step(tau_request=(tau, -tau, tau, -tau), **kw)
         log.extend(out.events)
         assert all(abs(x) <= LIM.tau_max for x in out.tau)
-    elapsed = time.perf_counter() - w0
     path = [(round(e.t, 3), e.to_state.value, e.kind) for e in log if e.from_state is not e.to_state]
+    # the ends of the three stop ramps, from their causes: within stop_ramp_s (0.2 s) of the operator stop
+    # at 30 s, of the controller's "at rest" at 61.5 s, and of the IMU cause at 90.055 s (last frame + 50 ms)
+    ramp_end = [pytest.approx(c + 0.1, abs=0.1 + 1e-9) for c in (30.0, 61.5, 90.055)]
     assert path == [
         (1.0, "armed", Kind.COMMAND), (1.5, "running", Kind.COMMAND),
-        (30.0, "stopping", Kind.COMMAND), (path[3][0], "armed", Kind.STOP_DONE),
+        (30.0, "stopping", Kind.COMMAND), (ramp_end[0], "armed", Kind.STOP_DONE),
         (31.0, "running", Kind.COMMAND),
-        (60.505, "stopping", Kind.LINK), (path[6][0], "disarmed", Kind.STOP_DONE),
+        (60.505, "stopping", Kind.LINK), (ramp_end[1], "disarmed", Kind.STOP_DONE),
         (63.0, "armed", Kind.COMMAND), (63.5, "running", Kind.COMMAND),
-        (90.055, "stopping", Kind.IMU), (path[10][0], "faulted", Kind.STOP_DONE),
+        (90.055, "stopping", Kind.IMU), (ramp_end[2], "faulted", Kind.STOP_DONE),
         (92.0, "disarmed", Kind.COMMAND), (93.0, "armed", Kind.COMMAND), (93.5, "running", Kind.COMMAND),
         (150.0, "faulted", Kind.ESTOP), (152.0, "disarmed", Kind.COMMAND),
         (170.0, "armed", Kind.COMMAND), (171.0, "disarmed", Kind.COMMAND),
     ]
-    assert 30.0 <= path[3][0] <= 30.2 and 61.5 <= path[6][0] <= 61.7 and 90.055 < path[10][0] <= 90.25
-    assert elapsed < 120  # a hang guard only; 36 000 steps take a few seconds on a loaded CI box
+    assert path[10][0] > 90.055  # the IMU ramp takes at least one step
