@@ -5,12 +5,13 @@ file, written back as TOML to a temporary file the agent loads).
 """
 from __future__ import annotations
 
-import ast
 import json
 import os
 import tempfile
 from dataclasses import dataclass
 from typing import Optional
+
+import tomli_w
 
 from .log import ReplayError, ReplayLog
 
@@ -39,17 +40,15 @@ def _meta_int(meta: dict, key: str, default: int) -> int:
         return default
 
 
-def _meta_literal(meta: dict, key: str):
-    """A metadata value written as JSON or as str() of a Python literal (RunLog writes str(v))."""
+def _meta_json(meta: dict, key: str):
+    """A metadata value the run wrote as JSON (plan_overrides); None when absent."""
     s = meta.get(key)
     if s is None:
         return None
-    for parse in (json.loads, ast.literal_eval):
-        try:
-            return parse(s)
-        except (ValueError, SyntaxError, TypeError):
-            continue
-    raise ReplayError(f"metadata {key!r}: cannot parse {s!r}")
+    try:
+        return json.loads(s)
+    except ValueError:
+        raise ReplayError(f"metadata {key!r}: not JSON: {s!r}") from None
 
 
 def _deep_merge(base: dict, over: dict, where: str = "") -> dict:
@@ -65,35 +64,12 @@ def _deep_merge(base: dict, over: dict, where: str = "") -> dict:
     return out
 
 
-def _toml_value(v) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, (int, float)):
-        return repr(v)
-    if isinstance(v, str):
-        return json.dumps(v)
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    raise ReplayError(f"controller override value {v!r}: not a TOML scalar or array")
-
-
 def dump_toml(d: dict) -> str:
-    """A parameter-file dict as TOML (tables of scalars and arrays: all controller_params.toml holds)."""
-    lines: list[str] = []
-
-    def table(prefix: str, t: dict) -> None:
-        scalars = {k: v for k, v in t.items() if not isinstance(v, dict)}
-        if prefix:
-            lines.append(f"[{prefix}]")
-        for k, v in scalars.items():
-            lines.append(f"{json.dumps(k) if not k.replace('_', '').replace('-', '').isalnum() else k} = "
-                         f"{_toml_value(v)}")
-        for k, v in t.items():
-            if isinstance(v, dict):
-                table(f"{prefix}.{k}" if prefix else k, v)
-
-    table("", d)
-    return "\n".join(lines) + "\n"
+    """A parameter-file dict as TOML (tomli_w; the temp controller file of a replay with overrides)."""
+    try:
+        return tomli_w.dumps(d)
+    except TypeError as e:
+        raise ReplayError(f"controller override: not TOML: {e}") from None
 
 
 def _controller_file(opts: ReplayOptions) -> tuple[Optional[str], Optional[str]]:
@@ -133,7 +109,7 @@ def agent_config(log: ReplayLog, opts: ReplayOptions) -> tuple[dict, list[str]]:
         # capture has no metadata at all and comes from the agent's default
         "controller": pick("controller", opts.controller, "paper" if log.kind == "mcap" else "robust", str),
         "plan_overrides": opts.plan_overrides if opts.plan_overrides is not None else (
-            _meta_literal(meta, "plan_overrides") or {}),
+            _meta_json(meta, "plan_overrides") or {}),
     }
     if opts.plan_overrides is None and "plan_overrides" not in meta and log.kind == "mcap":
         notes.append("metadata has no 'plan_overrides': assumed none")
