@@ -17,13 +17,14 @@ import math
 from dataclasses import dataclass, field, replace
 from typing import Any, Optional, Sequence
 
+from protocol import messages
+
 from . import stop_phase, sysid
 from .stop_phase import StopParams, StopState
 from .sat import sat
 
 Vec4 = tuple[float, float, float, float]
-
-PHASES = ("idle", "accelerate", "pulse", "hold", "stop", "sysid")
+PHASES = messages.PHASES  # the phase names are the wire's, defined once there
 
 
 @dataclass(frozen=True)

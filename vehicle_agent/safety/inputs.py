@@ -15,7 +15,7 @@ def _vec(name: str, v: Any, conv) -> tuple:
         raise SafetyInputError(f"{name} must be a sequence of 4 (FL, FR, RL, RR), got {v!r}") from None
     if len(t) != 4:
         raise SafetyInputError(f"{name} must have 4 entries (FL, FR, RL, RR), got {len(t)}")
-    return tuple(conv(x) for x in t)
+    return tuple(map(conv, t))
 
 
 def _opt_float(x: Any) -> Optional[float]:
@@ -26,38 +26,6 @@ def _err_code(x: Any) -> int:
     if isinstance(x, bool) or not isinstance(x, int) or x < 0:
         raise SafetyInputError(f"motor_error entries are axis error codes (int >= 0, 0 = ok), got {x!r}")
     return x
-
-
-def _inputs_exact(i: "SafetyInputs") -> bool:
-    """True if SafetyInputs.__post_init__ would leave every field as it is (the control loop's
-    case: floats, 4-tuples of exact types, bools), so it can skip converting them one by one."""
-    tau, me, hb, cl, cmds, n = (i.tau_request, i.motor_error, i.motor_hb_t, i.axis_closed_loop, i.commands,
-                                i.imu_checksum_errors)
-    lt, it = i.link_alive_t, i.imu_last_valid_t
-    if not (i.t.__class__ is float and i.r.__class__ is float and i.beta_est.__class__ is float
-            and i.speed.__class__ is float and (lt is None or lt.__class__ is float)
-            and (it is None or it.__class__ is float) and n.__class__ is int and n >= 0
-            and i.estop.__class__ is bool and i.shutdown.__class__ is bool and i.imu_counter_jump.__class__ is bool
-            and i.controller_stopped.__class__ is bool
-            and tau.__class__ is tuple and me.__class__ is tuple and hb.__class__ is tuple and cl.__class__ is tuple
-            and cmds.__class__ is tuple and len(tau) == 4 and len(me) == 4 and len(hb) == 4 and len(cl) == 4):
-        return False
-    for x in tau:
-        if x.__class__ is not float:
-            return False
-    for x in me:
-        if x.__class__ is not int or x < 0:
-            return False
-    for x in hb:
-        if x is not None and x.__class__ is not float:
-            return False
-    for x in cl:
-        if x.__class__ is not bool:
-            return False
-    for x in cmds:
-        if x.__class__ is not str:
-            return False
-    return True
 
 
 @dataclass(frozen=True)
@@ -106,8 +74,6 @@ class SafetyInputs:
     controller_stopped: bool = False
 
     def __post_init__(self) -> None:
-        if _inputs_exact(self):
-            return  # every field already is what the conversions below would make of it
         s = object.__setattr__
         try:
             s(self, "t", float(self.t))
