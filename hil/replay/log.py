@@ -11,15 +11,17 @@ from collections import defaultdict
 from dataclasses import dataclass, field
 from typing import Optional
 
+from protocol.odrive_defs import AxisState, Cmd
+
 
 # ODrive CANSimple command ids the agent (not the controller) sends; with the
 # project's DRIFT_ESTOP these tell a capture's directions apart.
-# Estop, Set_Axis_State, Set_Controller_Mode, Set_Input_Torque, Clear_Errors
-_AGENT_CMDS = frozenset({0x02, 0x07, 0x0B, 0x0E, 0x18})
-_SET_INPUT_TORQUE = 0x0E
-_SET_AXIS_STATE = 0x07
-_CLOSED_LOOP = 8
-_IDLE = 1
+_AGENT_CMDS = frozenset({Cmd.ESTOP, Cmd.SET_AXIS_STATE, Cmd.SET_CONTROLLER_MODE, Cmd.SET_INPUT_TORQUE,
+                         Cmd.CLEAR_ERRORS})
+_SET_INPUT_TORQUE = Cmd.SET_INPUT_TORQUE
+_SET_AXIS_STATE = Cmd.SET_AXIS_STATE
+_CLOSED_LOOP = AxisState.CLOSED_LOOP_CONTROL
+_IDLE = AxisState.IDLE
 STATE_KEYS = ("X", "Y", "psi", "u", "v", "r")
 
 

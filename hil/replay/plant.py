@@ -12,6 +12,8 @@ from collections import defaultdict
 from dataclasses import dataclass, field
 from typing import Optional
 
+from protocol.odrive_defs import Cmd
+
 from .config import _meta_int, _parse_faults, _profile, plant_config
 from .log import STATE_KEYS, LoggedFrame, ReplayError, ReplayLog, _step_time, agent_sent, describe_frame
 
@@ -233,7 +235,7 @@ def _compare_feedback(log: ReplayLog, produced: list[LoggedFrame]):
                 same += 1
             elif first is None or fa.t_ns < first[0]:
                 first = (fa.t_ns, fa, fb)
-            if fb is not None and aid & 0x1F == 0x09 and len(fa.data) == 8 and len(fb.data) == 8:
+            if fb is not None and aid & 0x1F == Cmd.GET_ENCODER_ESTIMATES and len(fa.data) == 8 and len(fb.data) == 8:
                 d = struct.unpack("<f", fa.data[4:])[0] - struct.unpack("<f", fb.data[4:])[0]
                 if math.isfinite(d):  # a fuzzing node's frames may carry NaN
                     dv.append(d)
