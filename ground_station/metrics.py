@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from typing import Optional
 
 import numpy as np
+from protocol.timebase import to_ns
 
 DEFAULT_WINDOW_S = 1.0
 
@@ -146,7 +147,7 @@ def stop_summary(truth, t_from_ns: int, t_to_ns: Optional[int] = None, settle_s:
         raise ValueError("no truth samples in the stop's window")
     speed = [math.hypot(d["u"], d["v"]) for d in seg]
     i_rest = next((i for i, v in enumerate(speed) if v < rest_speed), None)
-    t_settle = t_from_ns + int(round(settle_s * 1e9))
+    t_settle = t_from_ns + to_ns(settle_s)
     return {
         "t_rest_s": None if i_rest is None else (seg[i_rest]["t_ns"] - t_from_ns) / 1e9,
         "at_rest_for_good": i_rest is not None and max(speed[i_rest:]) < rest_speed,

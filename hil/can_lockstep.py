@@ -24,6 +24,7 @@ from vehicle_agent.params import SIM, VehicleParams
 from .imu_emu import ImuEmuConfig
 from .runlog import RunLog, car_metadata
 from .virtual_car import CarConfig, VirtualCar
+from protocol.timebase import to_ns
 
 
 class LockstepLink:
@@ -55,7 +56,7 @@ class LockstepLink:
         self._seq = 0
 
     def submit(self, verb: str, t: float, args: Optional[dict] = None) -> None:
-        c = msg.Command(t_ns=int(round(t * 1e9)), seq=self._seq, verb=verb, args=args or {}, sender="hil-scenario")
+        c = msg.Command(t_ns=to_ns(t), seq=self._seq, verb=verb, args=args or {}, sender="hil-scenario")
         self._seq += 1
         self.inbox.append(c)
         if self.on_command:
@@ -146,7 +147,7 @@ class LockstepRun:
         self._tap_t, self._tap_ns = math.nan, 0
         self.io = CanIO(self.agent_bus, driver, tap=self._tap if (self.log and rc.log_frames) else None)
         self.link = LockstepLink(self._on_publish, self._on_command,
-                                 clock_ns=lambda: int(round(self.clock.now() * 1e9)), vehicle_id=rc.vehicle_id)
+                                 clock_ns=lambda: to_ns(self.clock.now()), vehicle_id=rc.vehicle_id)
         self.agent = Agent(AgentConfig(vehicle_id=rc.vehicle_id, control_hz=rc.control_hz, params=p,
                                        estimator=rc.estimator, controller=rc.controller,
                                        plan_overrides=tuple(rc.plan_overrides.items()),
@@ -161,7 +162,7 @@ class LockstepRun:
 
     def _tap(self, t: float, aid: int, data: bytes, d: str, err: bool) -> None:
         if t != self._tap_t:  # every frame of a poll or a send shares its t: convert once
-            self._tap_t, self._tap_ns = t, int(round(t * 1e9))
+            self._tap_t, self._tap_ns = t, to_ns(t)
         self.log.can_frame(self._tap_ns, aid, data, d, err)
 
     def _on_command(self, c: msg.Command) -> None:
@@ -206,7 +207,7 @@ class LockstepRun:
                         over_at = t
                 if self.log:
                     x = self.car.plant.x
-                    self.log.truth(int(round(t * 1e9)), x, self.car.tau_cmd)
+                    self.log.truth(to_ns(t), x, self.car.tau_cmd)
                 for j in range(n_sub):
                     self.injector.on_plant(t + j * dt_p)
                     self.car.step()

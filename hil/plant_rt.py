@@ -21,6 +21,7 @@ from vehicle_agent.params import SIM
 
 from .runlog import RunLog, car_metadata
 from .virtual_car import CarConfig, VirtualCar
+from protocol.timebase import to_ns
 
 
 class TruthPublisher:
@@ -66,7 +67,7 @@ class RealtimeCar:
             car.t = now - dt
         while car.t + dt <= now:
             if self.on_truth and self.steps % self.truth_every == 0:
-                self.on_truth(int(round(car.t * 1e9)), list(car.plant.x), list(car.tau_cmd))
+                self.on_truth(to_ns(car.t), list(car.plant.x), list(car.tau_cmd))
             car.step()
             self.steps += 1
 

@@ -10,6 +10,7 @@ from vehicle_agent.params import SIM, VehicleParams
 from . import lockstep
 from .runlog import RunLog, car_metadata
 from .sensors import NoiseParams
+from protocol.timebase import to_ns
 
 
 def run_sim(scenario: str, out: str, seed: int = 0, noise: bool = True, vehicle_id: str = "car0",
@@ -40,7 +41,7 @@ def run_sim(scenario: str, out: str, seed: int = 0, noise: bool = True, vehicle_
     state_json, torque_json = State.json_bytes, TorqueCmd.json_bytes
 
     def on_record(rec: lockstep.Record) -> None:
-        t_ns = int(round(rec.t * 1e9))
+        t_ns = to_ns(rec.t)
         log.truth(t_ns, rec.x, rec.tau_cmd)
         u, b, r = rec.ref
         # the bytes of State(...).encode() / TorqueCmd(...).encode()

@@ -12,6 +12,7 @@ from typing import Any
 from protocol import keys
 from protocol import messages as msg
 from protocol.mcap_log import McapLogWriter
+from protocol.timebase import to_ns
 
 
 class BlackBox:
@@ -22,7 +23,7 @@ class BlackBox:
         self._frame_seq = 0
 
     def frame(self, t: float, aid: int, data: bytes, direction: str, err: bool) -> None:
-        t_ns = int(round(t * 1e9))
+        t_ns = to_ns(t)
         s = self._frame_seq
         self._frame_seq += 1
         self.w.write(self.k_frames, "drift.CanFrame", None, msg.can_frame_json(t_ns, s, aid, data, direction, err),

@@ -5,10 +5,6 @@ from dataclasses import dataclass
 from typing import Optional
 
 
-def ns_of(t: float) -> int:
-    return int(round(t * 1e9))
-
-
 @dataclass(frozen=True)
 class Case:
     """One row: the faults, an operator script [(t, verb)], and what the truth must show."""

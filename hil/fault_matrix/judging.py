@@ -10,7 +10,8 @@ from protocol import keys
 from protocol.mcap_log import read_messages
 
 from hil.can_lockstep import LockstepRun
-from hil.fault_matrix.cases import Case, ns_of
+from hil.fault_matrix.cases import Case
+from protocol.timebase import to_ns
 from hil.fault_matrix.running import MatrixInjector, MatrixRun
 
 
@@ -57,39 +58,39 @@ def _cause(inj: MatrixInjector, run: LockstepRun) -> Optional[tuple[int, int, st
     lim = run.agent.limits
     P = NS // run.rc.control_hz
     p = NS // run.rc.plant_hz
-    ramp = ns_of(lim.stop_ramp_s) + p
+    ramp = to_ns(lim.stop_ramp_s) + p
     now = P + p
     a = inj.history[0] if inj.history else None
     if a is None:
         return None
     f = a.fault
     if f.kind == "link-loss":  # a controlled stop: the supervisor's bound for it
-        return (ns_of(inj.link_hb_at_start) + ns_of(lim.link_timeout), ns_of(lim.controlled_stop_s) + ramp,
+        return (to_ns(inj.link_hb_at_start) + to_ns(lim.link_timeout), to_ns(lim.controlled_stop_s) + ramp,
                 "last heartbeat + link timeout")
     if f.kind in ("imu-stale", "imu-garbage"):
         good = a.extra.get("imu_last_good")
-        c_stale = _ceil_tick(ns_of(good), P) + ns_of(lim.imu_timeout) if good is not None else ns_of(a.t0)
+        c_stale = _ceil_tick(to_ns(good), P) + to_ns(lim.imu_timeout) if good is not None else to_ns(a.t0)
         if f.kind == "imu-stale":
             return c_stale, ramp, "last valid IMU sample + IMU timeout"
         bad = [b for b in inj.imu_bad_t if b >= a.t0 - 1e-9]
-        n, w = lim.checksum_burst, ns_of(lim.checksum_window_s)
+        n, w = lim.checksum_burst, to_ns(lim.checksum_window_s)
         for i in range(n - 1, len(bad)):
-            if ns_of(bad[i]) - ns_of(bad[i - n + 1]) <= w:
-                c = _ceil_tick(ns_of(bad[i]), P)
+            if to_ns(bad[i]) - to_ns(bad[i - n + 1]) <= w:
+                c = _ceil_tick(to_ns(bad[i]), P)
                 return (c, ramp, "IMU checksum burst") if c < c_stale else (c_stale, ramp, "IMU stale")
         return c_stale, ramp, "IMU stale"
     if f.kind == "motor-error":
         h = inj.first_bad_hb.get(f.wheel)
-        return (_ceil_tick(ns_of(h), P), now, "first heartbeat with the error") if h is not None else None
+        return (_ceil_tick(to_ns(h), P), now, "first heartbeat with the error") if h is not None else None
     if f.kind == "motor-heartbeat-loss":
         h = inj.hb_at_start.get(f.wheel)
-        return _ceil_tick(ns_of(h), P) + ns_of(lim.motor_hb_timeout), now, "last heartbeat + heartbeat timeout"
+        return _ceil_tick(to_ns(h), P) + to_ns(lim.motor_hb_timeout), now, "last heartbeat + heartbeat timeout"
     if f.kind == "agent-stall":
         rx = a.extra.get("last_rx")
         wd = run.car.cfg.watchdog_s
-        return ns_of(max(rx)) + ns_of(wd), 2 * p, "last frame to the axes + watchdog"
+        return to_ns(max(rx)) + to_ns(wd), 2 * p, "last frame to the axes + watchdog"
     if f.kind in ("estop-zenoh", "estop-can"):
-        return ns_of(a.t0), now, "first e-stop"
+        return to_ns(a.t0), now, "first e-stop"
     return None
 
 
@@ -113,7 +114,7 @@ def judge(case: Case, run: MatrixRun, path: str, t_fault: float) -> Row:
     row = Row(case.name, ", ".join(case.faults), False, fail, t_fault=t_fault)
     motion, states, stats = _read_log(path, run.rc.vehicle_id)
     truth = [(d["t_ns"], max(abs(x) for x in d["tau"])) for d in motion]
-    tf = ns_of(inj.history[0].t0) if inj.history else ns_of(t_fault)
+    tf = to_ns(inj.history[0].t0) if inj.history else to_ns(t_fault)
     after = [(t, m) for t, m in truth if t >= tf]
     if not after:
         fail.append("no truth samples after the fault")
@@ -168,8 +169,8 @@ def judge(case: Case, run: MatrixRun, path: str, t_fault: float) -> Row:
     deadline = tc + limit
     controlled = inj.history[0].fault.kind in CONTROLLED
     if controlled and row.time_to_zero_s is not None:
-        _judge_controlled(motion, states, tc, ns_of(row.time_to_zero_s) + tc, row)
-        deadline = min(deadline, ns_of(row.time_to_zero_s) + tc)  # the latch holds from the car's rest on
+        _judge_controlled(motion, states, tc, to_ns(row.time_to_zero_s) + tc, row)
+        deadline = min(deadline, to_ns(row.time_to_zero_s) + tc)  # the latch holds from the car's rest on
     row.tau_max_after_limit = max((m for t, m in after if t >= deadline), default=0.0)
     if row.tau_max_after_limit > ZERO_EPS:
         fail.append(f"|tau| {row.tau_max_after_limit:.4f} N m after the limit")
@@ -178,7 +179,7 @@ def judge(case: Case, run: MatrixRun, path: str, t_fault: float) -> Row:
                      math.inf)
     bad_axes = bad_state = 0
     for k in inj.ticks:
-        if ns_of(k.t) < deadline or k.t >= t_release - 1e-9:
+        if to_ns(k.t) < deadline or k.t >= t_release - 1e-9:
             continue
         if any(k.enabled):
             bad_axes += 1
@@ -238,8 +239,8 @@ def _judge_fuzz(case, run, path, truth, states, stats, row: Row) -> None:
     if ex["fuzz_rate_hz"] < 2000.0 - 1e-6 or dur < 5.0 - 1e-6:
         fail.append(f"fuzz {sent} frames in {dur:.3f} s: below 2000 frames/s for 5 s")
     # garbage counted: every fuzz frame shows in the agent's can_stats rx_errors, nothing before it
-    before = [s for s in stats if s[0] < ns_of(t0)]
-    after = [s for s in stats if s[0] >= ns_of(t1)]
+    before = [s for s in stats if s[0] < to_ns(t0)]
+    after = [s for s in stats if s[0] >= to_ns(t1)]
     base = before[-1][1] if before else 0
     if base != 0:
         fail.append(f"rx_errors {base} before the fuzz (expected 0)")
@@ -253,7 +254,7 @@ def _judge_fuzz(case, run, path, truth, states, stats, row: Row) -> None:
             fail.append(f"agent counted {delta} rx errors for {sent} fuzz frames")
     # the loop keeps its rate: a state message every period, no backlog, no safety reaction
     P = NS // run.rc.control_hz
-    win = [(t, s) for t, s in states if ns_of(t0) <= t <= ns_of(t1)]
+    win = [(t, s) for t, s in states if to_ns(t0) <= t <= to_ns(t1)]
     gaps = [b[0] - a_[0] for a_, b in zip(win, win[1:])]
     ex["periods_in_fuzz"] = len(win)
     ex["max_period_gap_s"] = max(gaps) / NS if gaps else None

@@ -11,7 +11,8 @@ from protocol import odrive as od
 
 from hil.can_lockstep import LockstepRun, RunConfig
 from hil.faults import FaultInjector
-from hil.fault_matrix.cases import Case, ns_of
+from hil.fault_matrix.cases import Case
+from protocol.timebase import to_ns
 
 
 class EndRun(Exception):
@@ -92,7 +93,7 @@ class MatrixInjector(FaultInjector):
             if a.fault.kind == "motor-heartbeat-loss":
                 self.hb_at_start[a.fault.wheel] = self.hb_t[a.fault.wheel]
         if not tick and r.log is not None and self._dense[0] <= t <= self._dense[1]:
-            r.log.truth(ns_of(t), r.car.plant.x, r.car.tau_cmd)
+            r.log.truth(to_ns(t), r.car.plant.x, r.car.tau_cmd)
 
     def _evidence(self, t: float) -> None:
         """What the car put on the bus in the step that just ended (it ended at t)."""

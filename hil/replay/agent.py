@@ -14,6 +14,7 @@ from typing import Any, Optional
 
 from .config import ReplayOptions, _controller_file, _profile, agent_config
 from .log import _SET_INPUT_TORQUE, LoggedFrame, ReplayError, ReplayLog, _step_time, describe_frame
+from protocol.timebase import to_ns
 
 
 @dataclass
@@ -97,7 +98,7 @@ def agent_replay(log: ReplayLog, opts: Optional[ReplayOptions] = None) -> AgentR
 
     def tap(t: float, aid: int, data: bytes, d: str, err: bool) -> None:
         if d == "tx":
-            sent[int(round(t * 1e9))].append(LoggedFrame(int(round(t * 1e9)), aid, bytes(data), "tx", err))
+            sent[to_ns(t)].append(LoggedFrame(to_ns(t), aid, bytes(data), "tx", err))
 
     published: list = []
     cfile, tmp = _controller_file(opts)

@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 from typing import Optional
 
 from protocol.odrive_defs import AxisState, Cmd
+from protocol.timebase import to_ns
 
 
 # ODrive CANSimple command ids the agent (not the controller) sends; with the
@@ -102,4 +103,4 @@ def _step_time(t_ns: int, hz: int) -> float:
     """The float the lockstep runner used for this step (k / control_hz), so the agent sees the same times."""
     k = round(t_ns * hz / 1e9)
     t = k / hz
-    return t if int(round(t * 1e9)) == t_ns else t_ns / 1e9
+    return t if to_ns(t) == t_ns else t_ns / 1e9
