@@ -162,6 +162,19 @@ class _Stamper:
         return next(self._seq[stream])  # itertools.count: atomic under the GIL
 
 
+def _admit(link: Any, msg: m.Message) -> Optional[tuple[str, int]]:
+    """What both links do first with a message: (stream, seq), or None when decimation skips it or the link
+    is closed (then counted as dropped)."""
+    stream = _stream_of(msg)
+    seq = link._stamper.stamp(stream)
+    if seq is None:
+        return None
+    if link._closed:
+        link.dropped[stream] += 1
+        return None
+    return stream, seq
+
+
 def _link_stats(link: Any, **extra: Any) -> dict:
     """The counters both links report (AgentLink over Zenoh, LocalLink in lockstep)."""
     out = {
@@ -294,13 +307,10 @@ class AgentLink:
 
     def publish(self, msg: m.Message) -> None:
         """Buffer msg for publishing; never blocks. When the buffer is full the oldest message is dropped (counted)."""
-        stream = _stream_of(msg)
-        seq = self._stamper.stamp(stream)
-        if seq is None:
+        admitted = _admit(self, msg)
+        if admitted is None:
             return
-        if self._closed:
-            self.dropped[stream] += 1
-            return
+        stream, seq = admitted
         buf = self._buf
         depth = len(buf)
         if depth >= self._cap:
@@ -530,13 +540,10 @@ class LocalLink:
                                 publish_reply=self._publish_reply, reject=lambda reply, respond: respond(reply))
 
     def publish(self, msg: m.Message) -> None:
-        stream = _stream_of(msg)
-        seq = self._stamper.stamp(stream)
-        if seq is None:
+        admitted = _admit(self, msg)
+        if admitted is None:
             return
-        if self._closed:
-            self.dropped[stream] += 1
-            return
+        stream, seq = admitted
         self._emit(stream, msg if msg.seq == seq else msgspec.structs.replace(msg, seq=seq))
 
     def _emit(self, stream: str, msg: m.Message) -> None:
