@@ -98,6 +98,12 @@ def build_parser() -> argparse.ArgumentParser:
                      help="receive queue bound; beyond it messages are dropped and counted (default 200000)")
     rec.add_argument("--status", metavar="S", type=at.nonneg_float, default=0.0,
                      help="print a status line every S seconds (default 0: only link changes and the summary)")
+    rec.add_argument("--foxglove", metavar="PORT", nargs="?", type=at.tcp_port, const=8765, default=None,
+                     help="serve the recorded channels live to Foxglove (WebSocket, foxglove.websocket.v1) on "
+                          "PORT (default 8765): open ws://127.0.0.1:PORT in Foxglove")
+    rec.add_argument("--foxglove-host", metavar="HOST", type=at.bind_host, default=None,
+                     help="address the Foxglove server listens on (default 127.0.0.1; another address opens it "
+                          "to that network, with no authentication)")
     sub = p.add_subparsers(dest="command", metavar="{cmd,report}", help="cmd: send a command; report: score a log",
                            description="without a subcommand, ground-station records")
     c = sub.add_parser("cmd", help="send one command and print the reply", epilog=EXIT_CODES,
@@ -157,8 +163,16 @@ def cmd_record(a: argparse.Namespace) -> int:
     except ConnectError as e:
         print(f"ground-station: {e}", file=sys.stderr)
         return EXIT_FAIL
-    writer = view = None
+    writer = view = live = None
     try:
+        if a.foxglove is not None:
+            from .foxglove_live import FoxgloveLive, FoxgloveLiveError
+
+            try:
+                live = FoxgloveLive(host=a.foxglove_host or "127.0.0.1", port=a.foxglove)
+            except FoxgloveLiveError as e:
+                print(f"ground-station: {e}", file=sys.stderr)
+                return EXIT_FAIL
         path = a.record if a.record is not None else default_record_path(a.vehicle)
         if path != "off":
             try:
@@ -175,14 +189,14 @@ def cmd_record(a: argparse.Namespace) -> int:
                 view = RerunView(a.rerun)
             except RerunError as e:
                 print(f"ground-station: {e}; continuing without Rerun", file=sys.stderr)
-        sink = LogSink(writer, view, pose_hz=a.pose_hz, out=lambda s: print(s, flush=True))
+        sink = LogSink(writer, view, pose_hz=a.pose_hz, out=lambda s: print(s, flush=True), live=live)
         cfg = RecorderConfig(vehicle=a.vehicle, heartbeat_hz=0.0 if a.no_heartbeat else a.heartbeat_hz,
                              queue_size=a.queue, status_interval_s=a.status)
         rec = Recorder(session, cfg, sink, out=lambda s: print(s, flush=True))
         writer = None  # owned by the sink from here on; rec.stop() finishes it
         try:
             print(f"ground-station: recording {', '.join(rec.subscriptions)} -> {path}"
-                  + (f", rerun {a.rerun}" if view else "")
+                  + (f", rerun {a.rerun}" if view else "") + (f", foxglove {live.url}" if live else "")
                   + ("" if a.no_heartbeat else f"; heartbeat {a.heartbeat_hz:g} Hz as {cfg.sender}"), flush=True)
             deadline = None if a.duration is None else time.monotonic() + a.duration
             while not stop.is_set():
@@ -195,6 +209,8 @@ def cmd_record(a: argparse.Namespace) -> int:
     finally:
         if writer is not None:
             writer.close()
+        if live is not None:
+            live.close()
         try:
             session.close()
         except Exception:
@@ -289,6 +305,8 @@ def _main(argv: Sequence[str]) -> int:
             p.error("report takes one vehicle id, not '*' (omit --vehicle for the only one in the log)")
         return cmd_report(a)  # vehicle None: the only vehicle in the log
     a.vehicle = a.vehicle or "car0"
+    if a.foxglove_host is not None and a.foxglove is None:
+        p.error("argument --foxglove-host: needs --foxglove [PORT]")
     return cmd_record(a)
 
 if __name__ == "__main__":

@@ -89,8 +89,10 @@ class LogSink:
     """Everything the writer thread does with one received payload (no Zenoh in here)."""
 
     def __init__(self, writer: Optional[McapLogWriter], view: Any = None, pose_hz: float = 50.0,
-                 out: Callable[[str], None] = print, clock: Optional[Callable[[], int]] = None):
+                 out: Callable[[str], None] = print, clock: Optional[Callable[[], int]] = None,
+                 live: Any = None):
         self.w = writer
+        self.live = live  # ground_station.foxglove_live.FoxgloveLive: every MCAP message, live (never blocks)
         self.view = view
         self.out = out
         self.clock = clock or WallClock()
@@ -169,6 +171,8 @@ class LogSink:
                 self.stats.write_errors += 1
                 if self.stats.write_errors == 1:
                     self.out(f"ground-station: MCAP write failed: {e}")
+        if self.live is not None:
+            self.live.publish(key, info.schema_name, info.schema, payload, t)
         kind = info.kind
         if kind == "state":
             if msg.X is not None and msg.Y is not None and msg.psi is not None:  # type: ignore[attr-defined]
@@ -196,20 +200,28 @@ class LogSink:
             self.view.add(vid, kind, msg, t)
 
     def _pose(self, topic: str, t: int, X: float, Y: float, psi: float) -> None:
-        if self.w is None:
+        if self.w is None and self.live is None:
             return
         if self.pose_period_ns:
             last = self._last_pose.get(topic)
             if last is not None and t - last < self.pose_period_ns:
                 return
             self._last_pose[topic] = t
-        self.w.write(topic, _FOX_POSE, None, m.pose_in_frame(t, X, Y, psi), t)
+        pose = m.pose_in_frame(t, X, Y, psi)
+        if self.live is not None:
+            self.live.publish(topic, _FOX_POSE, None, pose, t)
+        if self.w is None:
+            return
+        self.w.write(topic, _FOX_POSE, None, pose, t)
         self.stats.derived += 1
 
     def _fox_log(self, vid: str, t: int, level: str, text: str, name: str) -> None:
+        log = m.foxglove_log(t, level, text, name=name)
+        if self.live is not None:
+            self.live.publish(keys.foxglove_topic(vid, "log"), _FOX_LOG, None, log, t)
         if self.w is None:
             return
-        self.w.write(keys.foxglove_topic(vid, "log"), _FOX_LOG, None, m.foxglove_log(t, level, text, name=name), t)
+        self.w.write(keys.foxglove_topic(vid, "log"), _FOX_LOG, None, log, t)
         self.stats.derived += 1
 
     # recorder events
@@ -223,6 +235,9 @@ class LogSink:
             self.out(f"ground-station: {text}")
         ev = m.Event(t_ns=t, seq=self._ev_seq, level=level, source="ground-station", text=text)
         self._ev_seq += 1
+        if self.live is not None:
+            self.live.publish(GS_EVENT_TOPIC, ev.schema_name, type(ev).json_schema(), ev.encode(), t)
+            self.live.publish(GS_LOG_TOPIC, _FOX_LOG, None, m.foxglove_log(t, level, text, name="ground-station"), t)
         if self.w is not None:
             try:
                 self.w.write_message(GS_EVENT_TOPIC, ev, t)

@@ -116,6 +116,31 @@ def vehicle_or_all(text: str) -> str:
     return text if text == "*" else vehicle_id(text)
 
 
+tcp_port = _checked(_int, lambda v: 1 <= v <= 65535, "expected a TCP port in [1, 65535]", "tcp_port")
+"""A port to listen on (0, "any free port", is refused: the user must know where to connect)."""
+
+
+def bind_host(text: str) -> str:
+    """An address to listen on: an IPv4/IPv6 literal or a host name (looked up when the server starts).
+
+    Only the form is checked here; a host other than loopback is allowed
+    because the user typed it (the default stays 127.0.0.1)."""
+    import ipaddress
+    import re
+
+    allowed = "expected an IP address or host name to listen on, e.g. 127.0.0.1, 0.0.0.0, ::1"
+    try:
+        ipaddress.ip_address(text)
+        return text
+    except ValueError:
+        pass
+    labels = text.split(".")
+    if (not text or len(text) > 253 or labels[-1].isdigit()
+            or not all(re.fullmatch(r"[A-Za-z0-9]([A-Za-z0-9-]{0,61}[A-Za-z0-9])?", x) for x in labels)):
+        raise _bad(text, allowed)
+    return text
+
+
 ZENOH_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream", "unixpipe", "serial", "vsock")
 _IP_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws")
 

@@ -60,6 +60,8 @@ BAD: dict[str, list[str]] = {
     "name": ["", "a\nb"],
     "free": ["grip", ""],
     "address": ["", "host:99999", "host:", "h:x"],
+    "port": ["0", "70000", "65536", "-1", "abc", "1.5", ""],
+    "host": ["", "bad host", "999.1.1.1", "a..b", "-x", "x_y", "1.2.3"],
     "fault": ["melt@3", "link-loss@nan", "link-loss@-1", "link-loss@inf", "link-loss@3+0", "motor-error:XX@3",
               "link-loss"],
 }
@@ -86,7 +88,8 @@ SUBCOMMANDS: list[tuple[str, list[str], dict[str, str]]] = [
                                 "--name": "name", "--free": "free", "--window": "pos", "--max-rel-std": "pos"}),
     ("ground-station", [], {"--vehicle": "vehicle_or_all", "--record": "out_or_off", "--rerun": "rerun",
                             "--duration": "pos", "--heartbeat-hz": "hz", "--pose-hz": "nonneg", "--queue": "posint",
-                            "--status": "nonneg", "--connect": "endpoint", "--listen": "endpoint"}),
+                            "--status": "nonneg", "--connect": "endpoint", "--listen": "endpoint",
+                            "--foxglove": "port", "--foxglove-host": "host"}),
     ("ground-station", ["cmd", "arm"], {"--vehicle": "vehicle", "--timeout": "pos", "--connect": "endpoint",
                                         "--listen": "endpoint"}),
     ("ground-station", ["report", "x.mcap"], {"--window": "nonneg", "--plot": "out", "--vehicle": "vehicle"}),
