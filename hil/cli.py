@@ -154,7 +154,7 @@ def cmd_demo(a) -> int:
 
     try:
         r = run_demo(a.manoeuvre, a.duration, a.out, a.headless, a.seed, a.imu, hold_s=a.hold, params=a.profile,
-                     plant_params=_plant_params(a), controller=a.controller)
+                     plant_params=_plant_params(a), controller=a.controller, foxglove=a.foxglove)
     except (RuntimeError, OSError, ValueError) as e:
         print(f"hil demo: {e}", file=sys.stderr)
         return 1
@@ -236,6 +236,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--imu", choices=["ideal", "default", "realistic"], default="default", help="IMU model")
     p.add_argument("--hold", type=at.positive_float, default=None,
                    help="hold phase length [s] (> 0; default: the parameter file's)")
+    p.add_argument("--foxglove", metavar="PORT", type=at.tcp_port, default=None,
+                   help="the ground station also serves the run live to Foxglove on ws://127.0.0.1:PORT")
     add_car_args(p)
     add_controller_arg(p)
     p.set_defaults(func=cmd_demo)

@@ -31,10 +31,22 @@ def _gs(*args: str) -> list[str]:
     return [sys.executable, "-m", "ground_station.cli", *args]
 
 
+def gs_counts(gs_out: str) -> list[str]:
+    """The ground station's closing report: its totals line and the per-stream table (header included).
+
+    The recorder prints "ground-station: N messages, ..." and then one table
+    row per topic; the demo shows all of it under a header line (a fixed
+    tail cut the table's column header off once there were more topics)."""
+    lines = (gs_out or "").strip().splitlines()
+    start = next((i for i in range(len(lines) - 1, -1, -1) if " messages, " in lines[i]
+                  and lines[i].startswith("ground-station: ")), None)
+    return lines[start:] if start is not None else lines[-6:]
+
+
 def run_demo(manoeuvre: str = "figure-eight", duration: float = 40.0, out: Optional[str] = None,
              headless: bool = True, seed: int = 0, imu: str = "default", vehicle: str = "car0",
              log=print, hold_s: Optional[float] = None, params=None, plant_params=None,
-             controller: str = "robust") -> dict:
+             controller: str = "robust", foxglove: Optional[int] = None) -> dict:
     from vehicle_agent.can_io import CanIO, open_bus
     from vehicle_agent.clock import MonotonicClock
     from vehicle_agent.loop import Agent, AgentConfig
@@ -54,7 +66,8 @@ def run_demo(manoeuvre: str = "figure-eight", duration: float = 40.0, out: Optio
     chan = f"virtual:demo-{os.getpid()}"
     stop = threading.Event()
     clock = MonotonicClock()
-    log(f"hil demo: {manoeuvre} on the virtual car; agent Zenoh endpoint {ep}; logs in {run_dir}/")
+    log(f"hil demo: {manoeuvre} on the virtual car; agent Zenoh endpoint {ep}; logs in {run_dir}/"
+        + (f"; live in Foxglove: ws://127.0.0.1:{foxglove}" if foxglove else ""))
     # The car is advanced by the agent's own thread just before each control period: two Python
     # threads on a loaded host starve each other for 100 ms at a time (the agent then rightly
     # faults on stale heartbeats), while one thread keeps the car exactly on the real-time clock.
@@ -80,7 +93,8 @@ def run_demo(manoeuvre: str = "figure-eight", duration: float = 40.0, out: Optio
     agent_thread.start()
     rerun = f"save:{rrd_path}" if headless else "spawn"
     gs = subprocess.Popen(_gs("--connect", ep, "--connect", ep_truth, "--vehicle", vehicle, "--record", str(mcap_path), "--rerun", rerun,
-                              "--duration", str(duration + 15)), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                              "--duration", str(duration + 15),
+                              *(("--foxglove", str(foxglove)) if foxglove else ())), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                           text=True)
     result = {"dir": str(run_dir), "mcap": str(mcap_path), "rrd": str(rrd_path), "replies": []}
     try:
@@ -125,7 +139,11 @@ def run_demo(manoeuvre: str = "figure-eight", duration: float = 40.0, out: Optio
         link.close()
         result["gs_output"] = gs_out
         result["gs_returncode"] = gs.returncode
-    for line in (gs_out or "").strip().splitlines()[-6:]:
+    started = next((ln for ln in (gs_out or "").splitlines() if ln.startswith("ground-station: recording ")), None)
+    if started:
+        log(f"  [ground-station] {started}")
+    log("ground station, per stream (received, lost to seq gaps, restarts, duplicates, dropped here):")
+    for line in gs_counts(gs_out):
         log(f"  [ground-station] {line}")
     if manoeuvre == "sysid":  # no hold phases to score: the log is for `hil fit`
         log(f"identification log {mcap_path}: fit it with hil fit {mcap_path}")

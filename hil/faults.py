@@ -11,7 +11,7 @@ link-loss                  the scenario's ground-station heartbeat stops (the sa
 imu-stale                  the IMU node stops sending
 imu-garbage                the IMU node sends samples with a flipped payload bit (sample CRC
                            fails) and jumping counters, as a failing node would
-motor-error:<W>            the ODrive emulator of wheel W latches DRV_FAULT and disarms; while
+motor-error:<W>            (W: FL, FR, RL, RR or the index 0..3) the ODrive emulator of wheel W latches DRV_FAULT and disarms; while
                            the fault lasts the error comes back after every Clear_Errors (a
                            broken gate driver stays broken); after it, the latched error clears
                            only with Clear_Errors (a reset), as on the real controller
@@ -119,10 +119,12 @@ def parse_fault(spec: str) -> Fault:
         raise FaultSpecError(f"fault {spec!r}: unknown kind {kind!r}; known: {', '.join(KINDS)}")
     w = wheel.strip().upper()
     if kind in _WHEELED or (kind in _WHEEL_OPTIONAL and colon):
+        if w in ("0", "1", "2", "3"):  # DESIGN.md's wheel index (0 = FL ... 3 = RR)
+            return Fault(kind, t, int(w), duration)
         if w not in WHEELS:
             need = "needs" if kind in _WHEELED else "takes"
-            raise FaultSpecError(f"fault {spec!r}: {kind} {need} a wheel, one of {', '.join(WHEELS)} "
-                                 f"(e.g. {kind}:RL@{at})")
+            raise FaultSpecError(f"fault {spec!r}: {kind} {need} a wheel, one of {', '.join(WHEELS)} or its "
+                                 f"index 0..3 (e.g. {kind}:RL@{at} or {kind}:2@{at})")
         return Fault(kind, t, WHEELS.index(w), duration)
     if colon:
         raise FaultSpecError(f"fault {spec!r}: {kind} takes no wheel")

@@ -62,7 +62,7 @@ BAD: dict[str, list[str]] = {
     "address": ["", "host:99999", "host:", "h:x"],
     "port": ["0", "70000", "65536", "-1", "abc", "1.5", ""],
     "host": ["", "bad host", "999.1.1.1", "a..b", "-x", "x_y", "1.2.3"],
-    "fault": ["melt@3", "link-loss@nan", "link-loss@-1", "link-loss@inf", "link-loss@3+0", "motor-error:XX@3",
+    "fault": ["melt@3", "link-loss@nan", "link-loss@-1", "link-loss@inf", "link-loss@3+0", "motor-error:XX@3", "motor-error:4@3",
               "link-loss"],
 }
 CAR = {"--plant-mu": "mu", "--plant-calpha": "calpha", "--plant": "assign", "--profile": "profile"}
@@ -73,7 +73,8 @@ SUBCOMMANDS: list[tuple[str, list[str], dict[str, str]]] = [
                                 **CAR}),
     ("hil", ["run", "circle"], {"--seed": "seed", "--out": "out", "--vehicle": "vehicle", "--control-hz": "rate",
                                 "--imu-latency-ms": "latency", "--fault": "fault", **CAR}),
-    ("hil", ["demo"], {"--duration": "pos", "--out": "outdir", "--seed": "seed", "--hold": "pos", **CAR}),
+    ("hil", ["demo"], {"--duration": "pos", "--out": "outdir", "--seed": "seed", "--hold": "pos", "--foxglove": "port",
+                       **CAR}),
     ("hil", ["plant", "--can", "virtual:x"], {"--vehicle": "vehicle", "--seed": "seed", "--time-scale": "time_scale",
                                               "--duration": "pos", "--out": "out", "--zenoh-connect": "endpoint",
                                               "--zenoh-listen": "endpoint", **CAR}),

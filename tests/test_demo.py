@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from hil import metrics
+from hil.demo import free_port, gs_counts
 from protocol import keys
 from protocol.mcap_log import read_messages, summarize
 
@@ -20,10 +21,34 @@ NOMINAL = {"state": 200, "torque_cmd": 200, "feedback": 200}
 @pytest.fixture(scope="module")
 def demo_run(tmp_path_factory):
     d = tmp_path_factory.mktemp("demo")
+    fox = free_port()
     r = subprocess.run([sys.executable, "-m", "hil.cli", "demo", "--manoeuvre", "circle", "--hold", "5",
-                        "--headless", "--out", str(d)], capture_output=True, text=True, timeout=240)
+                        "--headless", "--out", str(d), "--foxglove", str(fox)], capture_output=True, text=True,
+                       timeout=240)
     assert r.returncode == 0, r.stdout + r.stderr
+    assert f"foxglove ws://127.0.0.1:{fox}" in r.stdout  # passed through to the ground station, which served it
     return d, r.stdout + r.stderr
+
+
+def test_gs_counts_keeps_the_table_header():
+    out = "\n".join(["ground-station: recording x -> y", "ground-station: car0: agent alive",
+                      "ground-station: 12 messages, 12 written, lost 0 (seq gaps), dropped here 0, undecodable 0",
+                      "topic                 received    lost restarts   dup gs-drop",
+                      *[f"drift/car0/telemetry/s{i}        1       0        0     0       0" for i in range(8)],
+                      "ground-station: wrote y"])
+    got = gs_counts(out)
+    assert got[0].startswith("ground-station: 12 messages") and got[1].startswith("topic ") and len(got) == 11
+
+
+@pytest.mark.slow
+def test_demo_prints_the_per_stream_counts_under_a_header(demo_run):
+    _, out = demo_run
+    lines = out.splitlines()
+    i = next(i for i, ln in enumerate(lines) if ln.startswith("ground station, per stream"))
+    assert "ground-station: " in lines[i + 1] and " messages, " in lines[i + 1]
+    assert lines[i + 2].split()[1:3] == ["topic", "received"]
+    rows = {ln.split()[1]: int(ln.split()[2]) for ln in lines[i + 3:] if "drift/car0/telemetry/" in ln}
+    assert rows[keys.telemetry_key("car0", "state")] > 1000
 
 
 @pytest.mark.slow
