@@ -45,6 +45,7 @@ class Client:
         self.server_info: dict | None = None
         self.channels: dict[int, dict] = {}
         self.sub_topic: dict[int, str] = {}
+        self.sub_channel: set[int] = set()
         self.messages: dict[str, list[tuple[int, bytes]]] = defaultdict(list)
         self._next_sub = 1
         self._stop = threading.Event()
@@ -54,7 +55,10 @@ class Client:
     def _subscribe(self, chans: list[dict]) -> None:
         subs = []
         for ch in chans:
+            if ch["id"] in self.sub_channel:  # advertised twice (a channel opened while we connected): once
+                continue
             if self.topics is None or ch["topic"] in self.topics:
+                self.sub_channel.add(ch["id"])
                 sid = self._next_sub
                 self._next_sub += 1
                 self.sub_topic[sid] = ch["topic"]
