@@ -135,6 +135,10 @@ def run(tmp_path_factory):
         clients = [Client(url, {STATE}), Client(url, None), Client(url, None, read=False)]
         assert wait_until(lambda: all(c.server_info for c in clients), 10)
         time.sleep(1.0)  # the passive recorder's subscriptions reach the agent's session
+        agent.publish_for(0.3)  # channels open at their first message; the clients subscribe on advertise
+        assert wait_until(lambda: all(STATE in c.sub_topic.values() for c in clients[:2]) and not agent.publishing,
+                          10)
+        n0 = agent.periods
         agent.publish_for(2.0)
         assert wait_until(lambda: not agent.publishing, 10)
         time.sleep(0.5)
@@ -147,7 +151,7 @@ def run(tmp_path_factory):
             if g.p.poll() is None:
                 g.p.kill()
     assert rc_a == 0 and rc_b == 0, gs_a.text() + gs_b.text()
-    return {"agent": agent, "clients": clients, "with": with_fox, "without": without, "out": gs_a.text(),
+    return {"agent": agent, "clients": clients, "n0": n0, "with": with_fox, "without": without, "out": gs_a.text(),
             "url": url}
 
 
@@ -170,7 +174,7 @@ def test_client_gets_server_info_and_the_mcap_channels(run):
 
 def test_state_messages_decode_and_validate_against_the_advertised_schema(run):
     n = run["agent"].periods
-    assert n >= 200
+    assert n - run["n0"] >= 200
     for c in run["clients"][:2]:
         schema = json.loads(c.by_topic()[STATE]["schema"])
         got = c.messages[STATE]
@@ -178,7 +182,7 @@ def test_state_messages_decode_and_validate_against_the_advertised_schema(run):
         for d in decoded:
             jsonschema.validate(d, schema)
         seqs = [d["seq"] for d in decoded]
-        assert seqs == list(range(seqs[0], n)) and seqs[0] <= 5, seqs[:10]  # subscribed as publishing began
+        assert seqs == list(range(seqs[0], n)) and seqs[0] <= run["n0"], seqs[:10]  # nothing lost once subscribed
         times = [t for t, _ in got]
         assert times == sorted(times) and times[0] > 1.6e18  # the recorder's receive time (wall clock, ns)
 
@@ -190,7 +194,7 @@ def test_the_everything_client_gets_every_telemetry_stream(run):
         seqs = [json.loads(p)["seq"] for _, p in c.messages[keys.telemetry_key("car0", stream)]]
         assert seqs and seqs[-1] == n - 1 and seqs == sorted(seqs), stream
     poses = [json.loads(p) for _, p in c.messages[keys.foxglove_topic("car0", "pose")]]
-    assert len(poses) >= n - 5 and {"timestamp", "frame_id", "pose"} <= set(poses[0])
+    assert len(poses) >= n - run["n0"] and {"timestamp", "frame_id", "pose"} <= set(poses[0])
 
 
 def test_mcap_is_the_same_with_and_without_foxglove(run):
