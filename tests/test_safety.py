@@ -179,6 +179,7 @@ CONDITIONS = {
     "motor_error": lambda t: dict(motor_error=(0, 8, 0, 0)),
     "motor_hb": lambda t: dict(motor_hb_t=(t, t, None, t)),
     "closed_loop": lambda t: dict(axis_closed_loop=(True, True, False, True)),
+    "bus_down": lambda t: dict(bus_down=True),
     "nan_torque": lambda t: dict(tau_request=(0.4, float("nan"), 0.4, 0.4)),
     "link": lambda t: dict(link_alive_t=t - 0.6),
     "imu": lambda t: dict(imu_last_valid_t=t - 0.06),
@@ -188,13 +189,14 @@ CONDITIONS = {
 }
 # (state the car is in) -> condition -> (state after the first step, state once it settled)
 TABLE = {
-    D: dict(estop=(F, F), motor_error=(D, D), motor_hb=(D, D), closed_loop=(D, D), nan_torque=(D, D),
+    D: dict(estop=(F, F), motor_error=(D, D), motor_hb=(D, D), closed_loop=(D, D), bus_down=(D, D), nan_torque=(D, D),
             link=(D, D), imu=(D, D), envelope=(D, D), shutdown=(D, D), clock=(F, F)),
-    A: dict(estop=(F, F), motor_error=(F, F), motor_hb=(F, F), closed_loop=(F, F), nan_torque=(F, F),
+    A: dict(estop=(F, F), motor_error=(F, F), motor_hb=(F, F), closed_loop=(F, F), bus_down=(F, F), nan_torque=(F, F),
             link=(D, D), imu=(A, A), envelope=(A, A), shutdown=(D, D), clock=(F, F)),
-    R: dict(estop=(F, F), motor_error=(F, F), motor_hb=(F, F), closed_loop=(F, F), nan_torque=(F, F),
+    R: dict(estop=(F, F), motor_error=(F, F), motor_hb=(F, F), closed_loop=(F, F), bus_down=(F, F), nan_torque=(F, F),
             link=(ST, D), imu=(ST, F), envelope=(ST, F), shutdown=(D, D), clock=(F, F)),
-    ST: dict(estop=(F, F), motor_error=(F, F), motor_hb=(F, F), closed_loop=(F, F), nan_torque=(ST, F),
+    ST: dict(estop=(F, F), motor_error=(F, F), motor_hb=(F, F), closed_loop=(F, F), bus_down=(F, F),
+             nan_torque=(ST, F),
              link=(ST, D), imu=(ST, F), envelope=(ST, F), shutdown=(D, D), clock=(F, F)),
 }
 
@@ -439,6 +441,24 @@ def test_never_heard_ground_station_refuses_arm():
     rig = Rig()
     out = rig.step(link_alive_t=None, commands=("arm",))
     assert out.state is State.DISARMED and "never received" in out.events[0].reason
+
+
+# --- the CAN link ------------------------------------------------------------------
+
+def test_can_link_down_faults_in_the_same_step_and_refuses_arm_until_it_is_back():
+    rig = Rig()
+    rig.to_running(tau=(0.4,) * 4)
+    out = rig.step(tau_request=(0.4,) * 4, bus_down=True)  # heartbeats and IMU all still fresh
+    assert out.state is State.FAULTED and out.tau == (0, 0, 0, 0) and not out.axes_closed_loop
+    assert kinds(out) == [Kind.BUS] and "CAN link down" in rig.sup.fault_reason
+    assert all(o.state is State.FAULTED for o in rig.run(20, bus_down=False))  # latched: the link back changes nothing
+    out = rig.step(commands=("reset",), bus_down=True)
+    assert out.state is State.DISARMED
+    out = rig.step(commands=("arm",), bus_down=True)
+    assert out.state is State.DISARMED and "CAN link down" in out.events[0].reason
+    assert all(o.state is State.DISARMED and o.tau == (0, 0, 0, 0) for o in rig.run(20))  # back: no torque by itself
+    out = rig.step(commands=("arm",))
+    assert out.state is State.ARMED
 
 
 # --- IMU -----------------------------------------------------------------------

@@ -8,6 +8,13 @@ virtual bus. Any other python-can interface can be named as
 
 Receiving is non-blocking and bounded per call, so a flood of garbage can
 delay the loop by at most `max_rx_per_poll` decodes and never stalls it.
+
+A link that goes down (ENETDOWN: `ip link set can0 down`, a USB adapter
+unplugged) is reported at once: `bus_down` is set by the first send or
+receive that fails with it, the supervisor faults on it in the same step
+(it does not wait for the IMU or the motor heartbeats to go stale), and it
+clears when a frame is received or sent again; `take_link_returned()` then
+tells the loop once, so it re-sends the axes' idle state.
 """
 from __future__ import annotations
 
@@ -23,11 +30,23 @@ from protocol import can_frames, imu_node
 from protocol import estop as estop_frames
 from protocol.wire import FrameError
 
+from . import can_socket
 from .motor_driver import Frame, MotorDriver
 
 _DRIVER, _IMU, _OTHER = 0, 1, 2  # who reads a frame id (CanIO._route)
 
 Tap = Callable[[float, int, bytes, str, bool], None]  # (t, id, data, "rx"|"tx", is_error)
+
+# errno of a send/recv that means the link itself is gone (not a full queue: ENOBUFS is transient)
+LINK_DOWN_ERRNOS = frozenset({errno.ENETDOWN, errno.ENODEV, errno.ENXIO})
+
+
+def _link_errno(e: BaseException) -> Optional[int]:
+    """The errno of a python-can error or OSError if it says the link is down, else None."""
+    code = getattr(e, "error_code", None)
+    if code is None:
+        code = getattr(e, "errno", None)
+    return code if code in LINK_DOWN_ERRNOS else None
 
 
 class BusOpenError(RuntimeError):
@@ -114,6 +133,33 @@ class CanIO:
         self.estop_source = ""
         self.last_tx_error: Optional[str] = None
         self._routes: dict[int, int] = {}  # the driver's owns() is a function of the id alone
+        self.bus_down = False  # the last send/recv said the link is down (LINK_DOWN_ERRNOS)
+        self.bus_down_reason = ""
+        self.bus_down_count = 0  # times the link went down
+        self._link_returned = False  # latched until take_link_returned()
+        self._sock = can_socket.raw_socket(bus)
+        # a second of the bus in the kernel, for a loop that stalls (can_socket); None: no kernel socket
+        self.rcvbuf = can_socket.raise_rcvbuf(self._sock) if self._sock is not None else None
+
+    # ------------------------------------------------------------- the link
+    def _down(self, e: BaseException, code: int) -> None:
+        if not self.bus_down:
+            self.bus_down = True
+            self.bus_down_count += 1
+            self.bus_down_reason = f"CAN link down ({errno.errorcode.get(code, code)}: {e})"
+
+    def _up(self) -> None:
+        self.bus_down = False
+        self._link_returned = True
+
+    def take_link_returned(self) -> bool:
+        """True once after a downed link carried a frame again (then the loop re-sends the idle state)."""
+        r, self._link_returned = self._link_returned, False
+        return r
+
+    def rx_dropped(self) -> Optional[int]:
+        """Frames the kernel dropped on the agent's socket (receive buffer full), None where unreadable."""
+        return can_socket.drops(self._sock)
 
     # ---------------------------------------------------------------- receive
     def poll(self, t: float) -> int:
@@ -126,9 +172,14 @@ class CanIO:
             except (can.CanError, OSError) as e:
                 self.stats.rx_errors["bus"] += 1
                 self.last_tx_error = str(e)
+                code = _link_errno(e)
+                if code is not None:
+                    self._down(e, code)
                 break
             if msg is None:
                 break
+            if self.bus_down:
+                self._up()
             n += 1
             handle(msg, t)
         return n
@@ -233,7 +284,12 @@ class CanIO:
                 self.stats.tx_errors += 1
                 self.last_tx_error = str(e)
                 ok = False
+                code = _link_errno(e)
+                if code is not None:
+                    self._down(e, code)
                 continue
+            if self.bus_down:
+                self._up()
             self.stats.tx_frames += 1
             self.stats.tx_bits += 47 + 8 * len(data)
             if self.tap:

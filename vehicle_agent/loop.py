@@ -280,6 +280,7 @@ class Agent:
             r=m.r, beta_est=beta_s,
             speed=(math.hypot(e.u, e.v) if e is not None else (abs(m.u) if math.isfinite(m.u) else 0.0)),
             estop=estop_now, estop_source=estop_src, commands=tuple(verbs), controller_stopped=stopped,
+            bus_down=io.bus_down,
         )
         self.sup, out = safety.step(self.sup, inp, self.limits)
         self._apply(out, t, estop_now)
@@ -325,6 +326,13 @@ class Agent:
         elif self.axes_live:
             io.send(drv.disarm_frames(), t)
             self.axes_live = False
+        if io.take_link_returned() and not out.axes_closed_loop:
+            # the CAN link is back: the axes missed whatever was sent while it was down, so they hear their
+            # idle state again (zero torque, IDLE); torque needs the operator's arm (the supervisor latched)
+            io.send(drv.disarm_frames(), t)
+            self.link.publish(msg.Event(t_ns=self._t_ns(t), seq=self._next_seq("event"), level="warn", source="can",
+                                        text=f"CAN link back: idle state re-sent to the axes; supervisor "
+                                             f"{out.state.value}, torque only after reset/arm"))
 
     def _answer(self, pending, out: safety.SafetyOutput) -> None:
         for pc, v, sv in pending:
@@ -397,7 +405,8 @@ class Agent:
             ages = [None if x.hb_t is None else max(0.0, (t - x.hb_t) * 1e3) for x in st]
             L.publish(msg.CanStats(t_ns=t_ns, seq=self._next_seq("can_stats"), rx_frames=s.rx_frames,
                                    tx_frames=s.tx_frames, rx_errors=dict(s.rx_errors), error_frames=s.error_frames,
-                                   bus_load=(s.rx_bits + s.tx_bits) / el / 1e6, age_ms=ages))
+                                   bus_load=(s.rx_bits + s.tx_bits) / el / 1e6, age_ms=ages,
+                                   tx_errors=s.tx_errors, rx_dropped=self.io.rx_dropped()))
 
     # ----------------------------------------------------------- lifecycle
     def shutdown(self) -> None:

@@ -25,6 +25,7 @@ condition                     disarmed    armed           running              s
 ============================  ==========  ==============  ===================  =====================
 e-stop (CAN, Zenoh, verb)     faulted     faulted         faulted (tau=0 now)  faulted (tau=0 now)
 motor error / no heartbeat    arm refused faulted         faulted (tau=0 now)  faulted (tau=0 now)
+CAN link down (ENETDOWN)      arm refused faulted         faulted (tau=0 now)  faulted (tau=0 now)
 axis not in closed loop       -           faulted after   faulted              faulted
                                           grace, or if it
                                           left it
@@ -45,7 +46,7 @@ Why these cells:
 
 * Faults that mean the actuators or the operator's kill switch can no longer
   be trusted (e-stop, motor error, lost motor heartbeat, axis out of closed
-  loop, the controller emitting NaN, time going backwards) cut torque in the
+  loop, the CAN link down, the controller emitting NaN, time going backwards) cut torque in the
   same step and idle the axes: a ramp would need the very actuator or
   controller that just failed. They latch until ``reset``.
 * Conditions about the vehicle's own state or sensing (IMU, envelope) stop
@@ -140,6 +141,7 @@ class Kind:
     REFUSED = "refused"      # an operator verb was refused (from_state == to_state)
     ESTOP = "estop"
     MOTOR = "motor"          # controller error, heartbeat missing, axis out of closed loop
+    BUS = "bus"              # the CAN link is down (ENETDOWN): no frame reaches the axes
     TORQUE = "torque"        # non-finite torque request
     CLOCK = "clock"          # time not finite or went backwards
     LINK = "link"            # ground-station heartbeat lost
@@ -333,7 +335,7 @@ def _inputs_exact(i: "SafetyInputs") -> bool:
             and i.speed.__class__ is float and (lt is None or lt.__class__ is float)
             and (it is None or it.__class__ is float) and n.__class__ is int and n >= 0
             and i.estop.__class__ is bool and i.shutdown.__class__ is bool and i.imu_counter_jump.__class__ is bool
-            and i.controller_stopped.__class__ is bool
+            and i.controller_stopped.__class__ is bool and i.bus_down.__class__ is bool
             and tau.__class__ is tuple and me.__class__ is tuple and hb.__class__ is tuple and cl.__class__ is tuple
             and cmds.__class__ is tuple and len(tau) == 4 and len(me) == 4 and len(hb) == 4 and len(cl) == 4):
         return False
@@ -380,6 +382,8 @@ class SafetyInputs:
     shutdown            the agent got SIGINT/SIGTERM: idle the axes now
     controller_stopped  the controller finished its stop phase (car at rest): a controlled
                         stop ends now
+    bus_down            the CAN link is down (a send or receive failed with ENETDOWN this
+                        step or before, and no frame has passed since): nothing reaches the axes
     """
 
     t: float
@@ -399,6 +403,7 @@ class SafetyInputs:
     commands: tuple[str, ...] = ()
     shutdown: bool = False
     controller_stopped: bool = False
+    bus_down: bool = False
 
     def __post_init__(self) -> None:
         if _inputs_exact(self):
@@ -427,6 +432,7 @@ class SafetyInputs:
         s(self, "shutdown", bool(self.shutdown))
         s(self, "imu_counter_jump", bool(self.imu_counter_jump))
         s(self, "controller_stopped", bool(self.controller_stopped))
+        s(self, "bus_down", bool(self.bus_down))
 
 
 @dataclass(frozen=True)
@@ -749,6 +755,8 @@ def step(sup: SupervisorState, inp: SafetyInputs, limits: SafetyLimits) -> tuple
              "estop" if "estop" in cmds else None)
 
     # -- immediate faults while the axes are live.
+    if w.state in _LIVE and inp.bus_down:  # first: the heartbeats below only go stale later
+        w.go(State.FAULTED, "CAN link down: no frame reaches the axes; zero torque, latched until reset", Kind.BUS)
     if w.state in _LIVE:
         why = _motor_problem(inp, lim)
         if why is None:
@@ -845,6 +853,8 @@ def _preconditions(verb: str, w: _Work, inp: SafetyInputs, lim: SafetyLimits) ->
         motor = _motor_problem(inp, lim)
         if motor:
             bad.append(f"motor controller: {motor}")
+        if inp.bus_down:
+            bad.append("CAN link down")
     elif verb == "start":
         if not w.engaged:
             out = [WHEELS[i] for i in range(4) if not inp.axis_closed_loop[i]]
