@@ -171,6 +171,9 @@ install_can() {
     for module in "${modules[@]}"; do
         run modprobe "$module" || printf 'warning: modprobe %s failed\n' "$module" >&2
     done
+    # the agent's CAN socket buffer: one second of the bus (net.core.rmem_max)
+    install_file "$DEPLOY/sysctl.d/90-drift-hil-can.conf" /etc/sysctl.d/90-drift-hil-can.conf 0644
+    run sysctl -p /etc/sysctl.d/90-drift-hil-can.conf
 }
 
 # Compile the numba kernels into the service's cache as the service user, so

@@ -152,6 +152,9 @@ def _main(argv: list[str]) -> int:
     t_end = None if a.duration is None else clock.now() + a.duration
     print(f"vehicle-agent {a.vehicle}: CAN {a.can}, profile {p.name}, {a.control_hz} Hz, disarmed", file=sys.stderr,
           flush=True)
+    if agent.io.rcvbuf is not None:  # a socketcan bus: say what the kernel granted (short: rmem_max)
+        print(f"vehicle-agent {a.vehicle}: {'warning: ' if agent.io.rcvbuf.short else ''}{agent.io.rcvbuf.describe()}",
+              file=sys.stderr, flush=True)
     try:
         agent.run_realtime(lambda: stop.is_set() or (t_end is not None and clock.now() >= t_end))
     finally:
