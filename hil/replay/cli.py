@@ -88,7 +88,9 @@ def add_replay_parser(subparsers) -> argparse.ArgumentParser:
                    "e.g. circle.gains.kp_r=0.7")
     p.add_argument("--estimator", choices=["ukf", "none"], default=None,
                    help="agent's estimator (default: the log's metadata, else ukf)")
-    p.add_argument("--control-hz", type=at.control_hz, default=None, help="agent rate (default: metadata, else 200)")
+    p.add_argument("--control-hz", type=at.control_hz, default=None,
+                   help="agent rate (default: metadata, else inferred from the log's timestamps: the State stream, "
+                        "a capture's send bursts; else 200)")
     p.add_argument("--controller", choices=["robust", "paper"], default=None,
                    help="agent's drift hold law (default: the log's metadata; a log without it: paper)")
     p.add_argument("--plan-override", action="append", default=[], metavar="KEY=NUMBER",

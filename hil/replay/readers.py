@@ -15,6 +15,7 @@ from typing import Optional, Sequence
 from .log import (
     _CLOSED_LOOP, _IDLE, _SET_AXIS_STATE, _SET_INPUT_TORQUE, LoggedFrame, ReplayError, ReplayLog, agent_sent,
 )
+from .period import infer_control_hz
 
 
 def open_log(path: str, vehicle_id: Optional[str] = None, *, control_hz: Optional[int] = None,
@@ -37,7 +38,7 @@ def open_log(path: str, vehicle_id: Optional[str] = None, *, control_hz: Optiona
         return read_mcap(path, vehicle_id)
     if path.endswith(".mcap"):
         raise ReplayError(f"{path}: not an MCAP file (bad magic {head!r})")
-    return read_capture(path, control_hz=control_hz or 200, commands=commands, scenario=scenario,
+    return read_capture(path, control_hz=control_hz, commands=commands, scenario=scenario,
                         vehicle_id=vehicle_id or "car0", heartbeat_hz=heartbeat_hz)
 
 
@@ -108,6 +109,11 @@ def read_mcap(path: str, vehicle_id: Optional[str] = None) -> ReplayLog:
         raise ReplayError(f"{path}: no {k_frames} channel: the run was logged without CAN frames "
                           f"(RunConfig.log_frames=False?), nothing to replay")
     times = [int(s["t_ns"]) for s in states]
+    if "control_hz" not in meta:  # e.g. a ground-station recording of a real car: the State stream's spacing
+        hz, how = infer_control_hz([t / 1e9 for t in times])
+        if hz is not None:
+            meta["control_hz"] = str(hz)
+            notes.append(f"metadata has no 'control_hz': {hz} Hz inferred from the State stream ({how})")
     steps = sorted(set(times))
     shutdown = steps[-1] if times.count(steps[-1]) >= 2 else None  # shutdown publishes a second State
     if cut is not None and not trunc.data_complete:
@@ -128,13 +134,14 @@ def read_mcap(path: str, vehicle_id: Optional[str] = None) -> ReplayLog:
 # --------------------------------------------------------------- capture --
 
 
-def read_capture(path: str, control_hz: int = 200, commands: Optional[Sequence[tuple[str, float]]] = None,
+def read_capture(path: str, control_hz: Optional[int] = None, commands: Optional[Sequence[tuple[str, float]]] = None,
                  scenario: Optional[str] = None, vehicle_id: str = "car0", heartbeat_hz: float = 10.0) -> ReplayLog:
     """A python-can log (candump -L .log, .asc, .blf, ...) as a ReplayLog.
 
     Directions come from the protocol (the agent sends only motor-controller
     commands), not from the capture's R/T flags, which say where the capture
-    was taken. Steps: a control_hz grid through the earliest agent frame; a
+    was taken. control_hz None: inferred from the agent's send bursts (hil.replay.period), else 200.
+    Steps: a control_hz grid through the earliest agent frame; a
     received frame is fed at the first step at or after its timestamp, a
     sent frame belongs to the nearest step. Commands: as given, else
     inferred (arm at the first closed-loop request, the manoeuvre at the
@@ -164,8 +171,15 @@ def read_capture(path: str, control_hz: int = 200, commands: Optional[Sequence[t
     raw = [m for m in raw if not getattr(m, "is_fd", False)]
     if not raw:
         raise ReplayError(f"{path}: no CAN frames in the capture" + (f" ({cut})" if cut else ""))
-    hz = int(control_hz)
     tx_t = [m.timestamp for m in raw if not m.is_error_frame and agent_sent(m.arbitration_id, m.is_extended_id)]
+    hz_note = ""
+    if control_hz is None:
+        inferred, how = infer_control_hz(tx_t)
+        hz = inferred or 200
+        hz_note = (f"; control rate {hz} Hz inferred from the agent's send bursts ({how})" if inferred else
+                   f"; control rate not inferable ({how}): assumed 200 Hz, give --control-hz")
+    else:
+        hz = int(control_hz)
     phase = 0.0
     if tx_t:
         # the agent polls at the start of its period and sends at the end: the grid goes through the
@@ -195,7 +209,7 @@ def read_capture(path: str, control_hz: int = 200, commands: Optional[Sequence[t
     # the agent stepped once before the first frame it saw (in lockstep: at t = 0, before the car spoke)
     ks = list(range(min(k_seen) - 1, max(k_seen) + 1))
     notes = [f"capture: {len(frames)} frames, steps inferred on a {hz} Hz grid"
-             + (f" (phase {phase * 1e3:.3f} ms)" if phase else "")]
+             + (f" (phase {phase * 1e3:.3f} ms)" if phase else "") + hz_note]
     # shutdown: the capture ends with every axis asked to IDLE (Agent.shutdown's disarm frames)
     shutdown = None
     txs = [f for f in frames if f.dir == "tx"]
