@@ -130,8 +130,6 @@ class _TimedWriter:
 
 
 def one_run(seconds: float, n_fast: int, n_slow: int, live_on: bool = True) -> dict:
-    import zenoh
-
     from ground_station.foxglove_live import FoxgloveLive
     from ground_station.recorder import LogSink, Recorder, RecorderConfig
     from ground_station.zconf import open_session

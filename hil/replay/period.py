@@ -30,11 +30,7 @@ def rates() -> list[int]:
 def infer_control_hz(times_s: Sequence[float]) -> tuple[Optional[int], str]:
     """(rate in Hz, how it was found) from event times in seconds (bursts allowed); (None, why not) else."""
     ts = sorted(times_s)
-    starts: list[float] = []
-    for t in ts:
-        if not starts or t - last > BURST_GAP_S:
-            starts.append(t)
-        last = t
+    starts = [t for i, t in enumerate(ts) if i == 0 or t - ts[i - 1] > BURST_GAP_S]
     gaps = [b - a for a, b in zip(starts, starts[1:])]
     if len(gaps) < MIN_INTERVALS:
         return None, f"only {len(gaps)} intervals between periods (need {MIN_INTERVALS})"

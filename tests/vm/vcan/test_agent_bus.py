@@ -11,7 +11,12 @@ pins what the *agent's* code makes of it, with the bus opened exactly as
   received complete: CanIO's counters, the kernel's per-filter match counters
   (/proc/net/can/rcvlist_fil) and the interface's drop counters agree;
 - `ip link set vcan0 down` makes CanIO.send return False (counted) and poll
-  count one bus error, then both work again once the link is back up.
+  count one bus error and flag the link down (the supervisor's bus_down input),
+  then both work again once the link is back up, and CanIO says once that it
+  returned;
+- the agent's socket gets a receive buffer of one second of the bus (root:
+  SO_RCVBUFFORCE past net.core.rmem_max), and the kernel's per-socket drop
+  counter (SO_MEMINFO) counts exactly the frames an undrained socket lost.
 
 The two-process flight (test_flight.py) checks the same filters on the
 running `vehicle-agent` process and what the safety supervisor does with a
@@ -137,6 +142,11 @@ def test_agent_bus_has_the_drivers_filters_in_the_kernel_and_error_frames_on(age
           f"after {len(outside)} outside + {len(inside)} inside + 1 error frame: rx_frames {io.stats.rx_frames}, "
           f"error_frames {io.stats.error_frames}, rx_errors {dict(io.stats.rx_errors)}")
     assert io.stats.rx_frames == len(inside)  # the three foreign frames never left the kernel
+    from vehicle_agent import can_socket
+
+    assert io.rcvbuf is not None and io.rcvbuf.forced and io.rcvbuf.got >= can_socket.WANT_RCVBUF, io.rcvbuf
+    assert io.bus.socket.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF) == io.rcvbuf.got
+    assert io.rx_dropped() == 0
     assert io.stats.error_frames == 1  # bypasses the id filters, counted, not decoded
     assert dict(io.stats.rx_errors) == {}
     assert all(s.hb_t is not None and not s.closed_loop for s in io.driver.status)
@@ -212,15 +222,18 @@ def test_link_down_is_a_counted_send_failure_and_one_receive_error_then_recovers
         io.poll(time.monotonic())
         ok = io.send(io.driver.torque_frames((0.1, 0.1, 0.1, 0.1)), time.monotonic())
         down_stats = (io.stats.tx_errors, dict(io.stats.rx_errors), io.last_tx_error)
+        down_flag = (io.bus_down, io.bus_down_reason)
         with pytest.raises(can.CanOperationError):  # the stand-in's own socket was flagged too; clear it
             tx.recv(timeout=0.0)
     finally:
         _ip("up")
     assert ok is False
+    assert down_flag[0] and "ENETDOWN" in down_flag[1], down_flag
     assert down_stats[0] == 4  # every frame of the period refused, each counted
     assert down_stats[1] == {"bus": 1}
     assert "Network is down" in (down_stats[2] or "")
     assert io.send(io.driver.torque_frames((0.0,) * 4), time.monotonic()) is True
+    assert not io.bus_down and io.take_link_returned() and not io.take_link_returned()  # said once
     _send(tx, *hb)
     end = time.monotonic() + 10.0
     while time.monotonic() < end and io.stats.rx_frames < 1:
@@ -229,3 +242,26 @@ def test_link_down_is_a_counted_send_failure_and_one_receive_error_then_recovers
     print(f"link down: send -> False, tx_errors {down_stats[0]}, rx_errors {down_stats[1]}, "
           f"last error {down_stats[2]!r}; after up: tx_frames {io.stats.tx_frames}, rx_frames {io.stats.rx_frames}")
     assert io.stats.rx_frames == 1 and io.stats.tx_frames == 4
+
+
+def test_kernel_drop_counter_counts_what_an_undrained_agent_socket_lost(agent_io) -> None:
+    """CanIO.rx_dropped() reads the socket's sk_drops: with a tiny buffer and nobody reading, sent - read."""
+    from protocol import can_frames, odrive as od
+
+    io, tx, _ = agent_io
+    io.bus.socket.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)  # the kernel's minimum-ish: a few frames
+    small = io.bus.socket.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+    assert io.rx_dropped() == 0
+    n = 200
+    for k in range(n):
+        _send(tx, *can_frames.encode(od.GetEncoderEstimates(k % 4, float(k), 0.0)))
+    time.sleep(0.5)
+    before = io.stats.rx_frames
+    end = time.monotonic() + 10.0
+    while time.monotonic() < end:
+        if io.poll(time.monotonic()) == 0:
+            break
+    got = io.stats.rx_frames - before
+    dropped = io.rx_dropped()
+    print(f"undrained agent socket, SO_RCVBUF {small} B: {n} sent, {got} read, kernel drop counter {dropped}")
+    assert 0 < got < n and dropped == n - got

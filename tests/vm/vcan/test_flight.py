@@ -384,6 +384,7 @@ class Flight:
     capture_error_frames: int = 0
     capture_bus_errors: list = dataclasses.field(default_factory=list)
     capture_frames: int = 0
+    capture_mono_off: float = math.nan  # capture timestamp - this value = time.monotonic()
     rc: dict = dataclasses.field(default_factory=dict)
     cpu: dict = dataclasses.field(default_factory=dict)  # name -> (CPU s used, wall s since the start)
     outputs: dict = dataclasses.field(default_factory=dict)
@@ -619,6 +620,7 @@ def fly(d: Path) -> Flight:
         cap.finish()
         f.capture_ids, f.capture_error_frames = cap.ids, cap.error_frames
         f.capture_bus_errors, f.capture_frames = cap.bus_errors, cap.frames
+        f.capture_mono_off = cap._mono_off
         f.outputs = {p.name: p.text() for p in procs}
         with contextlib.suppress(OSError, TypeError, ValueError):
             (d / "flight.json").write_text(json.dumps({
@@ -829,15 +831,16 @@ def test_link_down_mid_run_faults_the_supervisor_and_stops_the_car(flight: Fligh
           f"{t_zero:.3f} s ({(t_zero - t_down) * 1e3:.0f} ms after; limit: motor heartbeat timeout "
           f"{lim.motor_hb_timeout * 1e3:.0f} ms + periods)\n  events: " + "\n          ".join(
               f"t={t:.3f} {lvl}: {txt}" for t, lvl, txt in around))
-    # zero torque within the supervisor's motor-heartbeat timeout (the last heartbeat is at most one
-    # 20 ms heartbeat period older than the link loss; it is judged at the next 5 ms step), plus the
-    # ip command's own duration on the early side and two periods of loop lateness
-    assert t_zero - t_down <= lim.motor_hb_timeout + 4 * dt + (t_down_late - t_down)
-    # The event is in the log. The IMU goes stale first (imu_timeout 50 ms: a stop ramp that ends faulted),
-    # then the motor heartbeats (100 ms: faulted at once, torque cut); whichever lands first, the supervisor
-    # ends faulted, latched, with the cause in the text.
+    # zero torque at the agent's next step: its poll or send meets ENETDOWN and the supervisor faults on the
+    # link itself (it no longer waits 50 ms for the IMU or 100 ms for the motor heartbeats to go stale), plus
+    # the ip command's own duration on the early side and a period of loop lateness
+    assert t_zero - t_down <= 2 * dt + (t_down_late - t_down)
     faults = [txt for t, lvl, txt in around if lvl == "error" and "-> faulted" in txt]
-    assert faults and ("heartbeat" in faults[0] or "IMU stale" in faults[0]), around
+    assert faults and "CAN link down" in faults[0] and "[bus]" in faults[0], around
+    # the link back: the agent says so once and re-sent every axis its idle state; no torque by itself
+    back = [(t, txt) for t, lvl, txt in events if "CAN link back: idle state re-sent" in txt]
+    assert len(back) == 1 and agent_t(flight.t_up[0]) - dt <= back[0][0] <= t_up + 0.5, (back, t_up)
+    assert "faulted" in back[0][1]
     t_fault = next(t for t, lvl, txt in around if lvl == "error" and "-> faulted" in txt)
     assert t_fault <= t_zero + 1e-9
     # from the first stop decision on, no wheel's torque grows (ramp or cut, never a kick)
@@ -849,7 +852,29 @@ def test_link_down_mid_run_faults_the_supervisor_and_stops_the_car(flight: Fligh
     assert all(all(x == 0.0 for x in tau) for t, tau in torque if t >= t_zero)
     # What the agent's socket reported: ENETDOWN surfaces once, on the next recv (counted as rx_errors
     # "bus") or, if a send came first, on that send (counted in CanIO.stats.tx_errors, not published).
-    print(f"  agent can_stats after the link loss: rx_errors {stats[-1][1]['rx_errors'] if stats else None}")
+    print(f"  agent can_stats after the link loss: rx_errors {stats[-1][1]['rx_errors'] if stats else None}, "
+          f"tx_errors {stats[-1][1].get('tx_errors') if stats else None}, "
+          f"rx_dropped {stats[-1][1].get('rx_dropped') if stats else None}")
+    # the refused sends are counted in telemetry; the kernel's drop counter is readable on vcan0 and zero
+    # (the agent's socket holds a second of the bus)
+    assert stats[-1][1].get("tx_errors", 0) >= 8  # at least the fault step's disarm frames (2 per axis)
+    assert all(d.get("tx_errors", 0) == 0 for t, d in stats if t < t_down)
+    assert all(d.get("rx_dropped") == 0 for t, d in stats)
+    # the capture: after the silence of the downed link the agent's first frames are the idle state
+    import can as _can
+
+    from protocol import can_frames, odrive as od
+
+    with _can.LogReader(str(flight.capture_all)) as reader:
+        sent = [(m.timestamp - flight.capture_mono_off, m) for m in reader
+                if not m.is_error_frame and m.arbitration_id >> 5 < 4
+                and m.arbitration_id & 0x1F in (od.Cmd.SET_AXIS_STATE, od.Cmd.SET_INPUT_TORQUE)]
+    after_up = [can_frames.decode(m.arbitration_id, bytes(m.data)) for t, m in sent if t >= flight.t_up[0]][:8]
+    print(f"  capture: first agent frames after the link came back: {after_up}")
+    assert sorted((type(x).__name__, x.node_id) for x in after_up) == sorted(
+        [("SetInputTorque", n) for n in range(4)] + [("SetAxisState", n) for n in range(4)])
+    assert all(x.torque_nm == 0.0 for x in after_up if isinstance(x, od.SetInputTorque))
+    assert all(x.requested_state == od.AxisState.IDLE for x in after_up if isinstance(x, od.SetAxisState))
 
     # the car (truth): the emulated controllers never heard the zero commands, so their watchdog idles
     # the axes; the plant kept running through the link loss
