@@ -20,7 +20,6 @@ import argparse
 import json
 import multiprocessing as mp
 import os
-import socket
 import statistics
 import struct
 import sys
@@ -29,24 +28,12 @@ import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
+from bench_zenoh import free_port, pct  # noqa: E402  (one copy of the port and percentile helpers)
 from protocol import keys  # noqa: E402
 from protocol import messages as m  # noqa: E402
 
 VID = "car0"
 STREAMS = ("state", "torque_cmd", "feedback", "safety", "can_stats", "event")
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def pct(xs: list[float], q: float) -> float:
-    xs = sorted(xs)
-    if not xs:
-        return float("nan")
-    return xs[min(len(xs) - 1, max(0, int(round(q / 100 * (len(xs) - 1)))))]
 
 
 def publisher(endpoint: str, seconds: float, start_evt, hz: float = 200.0) -> None:
