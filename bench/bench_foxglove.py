@@ -70,6 +70,7 @@ def client(url: str, read: bool, seconds: float, out_q) -> None:
     got: list[tuple[str, int, int]] = []
     subs: dict[int, str] = {}
     seen: set[int] = set()
+    sub_ch: dict[int, int] = {}
     with connect(url, subprotocols=["foxglove.websocket.v1", "foxglove.sdk.v1"], max_size=None) as ws:
         end = time.monotonic() + seconds
         while time.monotonic() < end:
@@ -90,9 +91,14 @@ def client(url: str, read: bool, seconds: float, out_q) -> None:
                         seen.add(ch["id"])
                         sid = len(subs) + 1
                         subs[sid] = ch["topic"]
+                        sub_ch[sid] = ch["id"]
                         new.append({"id": sid, "channelId": ch["id"]})
                     if new:
                         ws.send(json.dumps({"op": "subscribe", "subscriptions": new}))
+                elif d["op"] == "status" and d.get("message", "").startswith("Unknown channel ID: "):
+                    cid = int(d["message"].rsplit(" ", 1)[1])  # foxglove-sdk's advertise/subscribe race: again
+                    ws.send(json.dumps({"op": "subscribe", "subscriptions": [
+                        {"id": sid, "channelId": c} for sid, c in sub_ch.items() if c == cid]}))
                 elif d["op"] != "serverInfo":
                     print(f"client: {d}", file=sys.stderr)
             elif frame[0] == 0x01:

@@ -12,6 +12,7 @@ nor loses anything in the log, slow client or not.
 from __future__ import annotations
 
 import json
+import re
 import struct
 import threading
 import time
@@ -46,6 +47,8 @@ class Client:
         self.channels: dict[int, dict] = {}
         self.sub_topic: dict[int, str] = {}
         self.sub_channel: set[int] = set()
+        self.sub_ids: dict[int, int] = {}  # subscription id -> channel id
+        self.resubscribed = 0
         self.messages: dict[str, list[tuple[int, bytes]]] = defaultdict(list)
         self._next_sub = 1
         self._stop = threading.Event()
@@ -61,6 +64,7 @@ class Client:
                 self.sub_channel.add(ch["id"])
                 sid = self._next_sub
                 self._next_sub += 1
+                self.sub_ids[sid] = ch["id"]
                 self.sub_topic[sid] = ch["topic"]
                 subs.append({"id": sid, "channelId": ch["id"]})
         if subs:
@@ -86,6 +90,13 @@ class Client:
                     for ch in d["channels"]:
                         self.channels[ch["id"]] = ch
                     self._subscribe(d["channels"])
+                elif d["op"] == "status" and (u := re.match(r"Unknown channel ID: (\d+)", d.get("message", ""))):
+                    # foxglove-sdk 0.30 sometimes takes a subscribe that follows its advertise at once for an
+                    # unknown channel (it registers the channel after sending the advertise): ask again
+                    cid = int(u.group(1))
+                    self.resubscribed += 1
+                    self.ws.send(json.dumps({"op": "subscribe", "subscriptions": [
+                        {"id": sid, "channelId": cid} for sid, c in self.sub_ids.items() if c == cid]}))
             elif frame[0] == 0x01:  # messageData: op, subscription id, log time, payload
                 sid, t = struct.unpack_from("<IQ", frame, 1)
                 self.messages[self.sub_topic[sid]].append((t, bytes(frame[13:])))
