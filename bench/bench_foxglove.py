@@ -12,7 +12,7 @@ Zenoh, which the MCAP log_time and the messageData timestamp carry) on CLOCK_MON
 process on the host shares: MCAP = the writer thread returned from McapLogWriter.write; live = the
 client process decoded the messageData frame. Medians over --repeats runs of the per-run p50/p99.
 
-    python bench/bench_foxglove.py [--seconds 5] [--repeats 3] [--clients 1] [--slow 1]
+    python bench/bench_foxglove.py [--seconds 5] [--repeats 3] [--clients 1] [--slow 1] [--without] [--publish-cost]
 """
 from __future__ import annotations
 
@@ -81,6 +81,8 @@ def client(url: str, read: bool, seconds: float, out_q) -> None:
                 frame = ws.recv(timeout=0.2)
             except TimeoutError:
                 continue
+            except Exception:  # the server closed (the run is over)
+                break
             if isinstance(frame, str):
                 d = json.loads(frame)
                 if d["op"] == "advertise":
@@ -180,6 +182,40 @@ def one_run(seconds: float, n_fast: int, n_slow: int, live_on: bool = True) -> d
     return out
 
 
+def publish_cost(n: int = 20000) -> dict:
+    """FoxgloveLive.publish on the writer thread, per message (us): no client, then one subscribed client
+    that reads everything in another process, then one that never reads (its queue full: drop-oldest)."""
+    from ground_station.foxglove_live import FoxgloveLive
+
+    ctx = mp.get_context("spawn")
+    ex = m.example_messages()["drift.State"]
+    schema, payload = type(ex).json_schema(), ex.encode()
+    out = {}
+    for label, read in (("no_client", None), ("reading_client", True), ("never_reading_client", False)):
+        live = FoxgloveLive(port=free_port())
+        c = None
+        if read is not None:
+            q = ctx.Queue()
+            c = ctx.Process(target=client, args=(live.url, read, 12.0, q))
+            c.start()
+            live.publish("bench/state", ex.schema_name, schema, payload, time.time_ns())  # advertise
+            end = time.monotonic() + 10
+            while time.monotonic() < end and not live._channels["bench/state"].has_sinks():
+                time.sleep(0.05)
+        samples = []
+        for _ in range(5):
+            t0 = time.perf_counter_ns()
+            for _ in range(n // 5):
+                live.publish("bench/state", ex.schema_name, schema, payload, time.time_ns())
+            samples.append((time.perf_counter_ns() - t0) / (n // 5) / 1e3)
+            time.sleep(0.2)  # the reading client keeps up between bursts
+        out[f"publish_us_{label}"] = statistics.median(samples)
+        live.close()
+        if c is not None:
+            c.join(20)
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=5.0)
@@ -187,8 +223,13 @@ def main() -> None:
     ap.add_argument("--clients", type=int, default=1, help="fast clients (read everything)")
     ap.add_argument("--slow", type=int, default=1, help="clients that subscribe to everything and never read")
     ap.add_argument("--without", action="store_true", help="also run without the live server (MCAP latency only)")
+    ap.add_argument("--publish-cost", action="store_true", help="also time FoxgloveLive.publish per message")
     a = ap.parse_args()
+    if a.publish_cost:
+        print("publish cost: " + json.dumps({k: round(v, 2) for k, v in publish_cost().items()}))
     runs = [one_run(a.seconds, a.clients, a.slow) for _ in range(a.repeats)]
+    if not runs:
+        return
     for r in runs:
         print(json.dumps({k: round(v, 3) if isinstance(v, float) else v for k, v in r.items()}))
     med = {k: statistics.median(r[k] for r in runs) for k in runs[0]}
