@@ -45,7 +45,7 @@ class RunLog:
 
     The per-period records are encoded straight to bytes (Message.json_bytes,
     pose_in_frame_json, can_frame_json: the same bytes as the messages'
-    checked encoders) and CAN frames are written in batches: held until the
+    encode()) and CAN frames are written in batches: held until the
     next other record or clock change (truth), so they land in the file in
     the same order and at the same clock value, hence the same chunks.
     """
@@ -76,7 +76,7 @@ class RunLog:
         if self._frames:
             self._flush_frames()
         # = self.w.write_message(topic, m, m.t_ns), one call less
-        self.w.write_encoded(topic, m.schema_name, m.encode(), m.t_ns, m.seq, type(m)._full_schema)
+        self.w.write_encoded(topic, m.schema_name, m.encode(), m.t_ns, m.seq, type(m).schema_json)
 
     def telemetry(self, m: msg.Message) -> None:
         self.put(self._telemetry_key(m.stream), m)
@@ -85,7 +85,7 @@ class RunLog:
         """telemetry(cls(...)) for the bytes cls.json_bytes(...) gave (t_ns and seq: the message's own)."""
         if self._frames:
             self._flush_frames()
-        self.w.write_encoded(self._telemetry_key(cls.stream), cls.schema_name, data, t_ns, seq, cls._full_schema)
+        self.w.write_encoded(self._telemetry_key(cls.stream), cls.schema_name, data, t_ns, seq, cls.schema_json)
 
     def _telemetry_key(self, stream: Optional[str]) -> str:
         k = self._k_telemetry.get(stream)  # type: ignore[arg-type]
@@ -99,11 +99,10 @@ class RunLog:
         self.t_s = t_ns * 1e-9
         seq = self.seq(self.k_truth)
         X, Y, psi, u, v = x[0], x[1], x[2], x[3], x[4]
-        # x[6:10] and tau_cmd as they come: a list or tuple is encoded as is, anything else (a numpy
-        # array, an iterable) takes the checked path, which turns it into the same list
+        # x[6:10] and tau_cmd as they come: msgspec writes a list or tuple as is, a numpy array through its tolist()
         data = msg.HilTruth.json_bytes(t_ns, seq, X, Y, psi, u, v, x[5], math.atan2(v, u), x[6:10], tau_cmd)
         w = self.w
-        w.write_encoded(self.k_truth, "drift.HilTruth", data, t_ns, seq, msg.HilTruth._full_schema)
+        w.write_encoded(self.k_truth, "drift.HilTruth", data, t_ns, seq, msg.HilTruth.schema_json)
         w.write_encoded(self.k_pose, "foxglove.PoseInFrame", msg.pose_in_frame_json(t_ns, X, Y, psi), t_ns)
 
     def can_frame(self, t_ns: int, aid: int, data: bytes, direction: str, err: bool = False) -> None:

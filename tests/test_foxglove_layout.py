@@ -28,18 +28,34 @@ def _schemas(vid: str) -> dict[str, dict]:
     return out
 
 
+def _variants(schema: dict) -> list[dict]:
+    """The schema and, for a nullable or union one, each alternative (anyOf / oneOf)."""
+    return [schema] + [v for k in ("anyOf", "oneOf") for v in schema.get(k, [])]
+
+
+def _types(schema: dict) -> set:
+    out = set()
+    for v in _variants(schema):
+        t = v.get("type")
+        out |= set(t) if isinstance(t, list) else ({t} if t else set())
+        if "enum" in v or "const" in v:
+            out.add("enum")
+    return out
+
+
 def _resolve(schema: dict, rest: str) -> dict:
     """The sub-schema a field path (".a.b[2]") names, or AssertionError naming the bad step."""
     for name, idx in re.findall(r"\.([A-Za-z_]\w*)|\[(\d+)\]", rest):
         if name:
-            props = schema.get("properties", {})
-            assert name in props, f"no field {name!r} (has {sorted(props)})"
-            schema = props[name]
+            obj = next((v for v in _variants(schema) if name in v.get("properties", {})), None)
+            assert obj is not None, f"no field {name!r} (has {sorted(schema.get('properties', {}))})"
+            schema = obj["properties"][name]
         else:
-            assert schema.get("type") in ("array", ["array", "null"]) or "items" in schema, f"[{idx}] on a non-array"
-            n = schema.get("maxItems")
+            arr = next((v for v in _variants(schema) if "items" in v), None)
+            assert arr is not None, f"[{idx}] on a non-array"
+            n = arr.get("maxItems")
             assert n is None or int(idx) < n, f"index {idx} >= {n}"
-            schema = schema["items"]
+            schema = arr["items"]
     return schema
 
 
@@ -65,8 +81,7 @@ def test_every_message_path_and_topic_exists_in_the_schemas():
         topic = next((t for t in sorted(schemas, key=len, reverse=True) if path.startswith(t + ".")), None)
         assert topic is not None, f"{pid}: {path}: not a recorded topic"
         leaf = _resolve(schemas[topic], path[len(topic):])
-        assert leaf.get("type") in ("number", "string", ["number", "null"], ["string", "null"]) or "enum" in leaf, \
-            (pid, path, leaf)
+        assert _types(leaf) & {"number", "integer", "string", "enum"}, (pid, path, leaf)  # a plottable leaf
         seen += 1
     assert seen >= 20
     for pid, c in cfg.items():
