@@ -120,6 +120,10 @@ class _TimedWriter:
         self._w.write(topic, schema_name, schema, message, log_time_ns, publish_time_ns, sequence)
         self._stamps.append((topic, log_time_ns, time.monotonic_ns()))
 
+    def write_encoded(self, topic, schema_name, data, log_time_ns, *args, **kw):  # the recorder's hot path
+        self._w.write_encoded(topic, schema_name, data, log_time_ns, *args, **kw)
+        self._stamps.append((topic, log_time_ns, time.monotonic_ns()))
+
     def __getattr__(self, name):
         return getattr(self._w, name)
 
