@@ -25,6 +25,7 @@ condition                     disarmed    armed           running              s
 ============================  ==========  ==============  ===================  =====================
 e-stop (CAN, Zenoh, verb)     faulted     faulted         faulted (tau=0 now)  faulted (tau=0 now)
 motor error / no heartbeat    arm refused faulted         faulted (tau=0 now)  faulted (tau=0 now)
+CAN link down (ENETDOWN)      arm refused faulted         faulted (tau=0 now)  faulted (tau=0 now)
 axis not in closed loop       -           faulted after   faulted              faulted
                                           grace, or if it
                                           left it
@@ -45,7 +46,7 @@ Why these cells:
 
 * Faults that mean the actuators or the operator's kill switch can no longer
   be trusted (e-stop, motor error, lost motor heartbeat, axis out of closed
-  loop, the controller emitting NaN, time going backwards) cut torque in the
+  loop, the CAN link down, the controller emitting NaN, time going backwards) cut torque in the
   same step and idle the axes: a ramp would need the very actuator or
   controller that just failed. They latch until ``reset``.
 * Conditions about the vehicle's own state or sensing (IMU, envelope) stop

@@ -53,6 +53,8 @@ class SafetyInputs:
     shutdown            the agent got SIGINT/SIGTERM: idle the axes now
     controller_stopped  the controller finished its stop phase (car at rest): a controlled
                         stop ends now
+    bus_down            the CAN link is down (a send or receive failed with ENETDOWN this
+                        step or before, and no frame has passed since): nothing reaches the axes
     """
 
     t: float
@@ -72,6 +74,7 @@ class SafetyInputs:
     commands: tuple[str, ...] = ()
     shutdown: bool = False
     controller_stopped: bool = False
+    bus_down: bool = False
 
     def __post_init__(self) -> None:
         s = object.__setattr__
@@ -98,3 +101,4 @@ class SafetyInputs:
         s(self, "shutdown", bool(self.shutdown))
         s(self, "imu_counter_jump", bool(self.imu_counter_jump))
         s(self, "controller_stopped", bool(self.controller_stopped))
+        s(self, "bus_down", bool(self.bus_down))

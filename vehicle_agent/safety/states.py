@@ -48,6 +48,7 @@ class Kind:
     REFUSED = "refused"      # an operator verb was refused (from_state == to_state)
     ESTOP = "estop"
     MOTOR = "motor"          # controller error, heartbeat missing, axis out of closed loop
+    BUS = "bus"              # the CAN link is down (ENETDOWN): no frame reaches the axes
     TORQUE = "torque"        # non-finite torque request
     CLOCK = "clock"          # time not finite or went backwards
     LINK = "link"            # ground-station heartbeat lost

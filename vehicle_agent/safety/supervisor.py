@@ -147,6 +147,8 @@ def step(sup: SupervisorState, inp: SafetyInputs, limits: SafetyLimits) -> tuple
              "estop" if "estop" in cmds else None)
 
     # -- immediate faults while the axes are live.
+    if w.state in _LIVE and inp.bus_down:  # first: the heartbeats below only go stale later
+        w.go(State.FAULTED, "CAN link down: no frame reaches the axes; zero torque, latched until reset", Kind.BUS)
     if w.state in _LIVE:
         why = motor_problem(inp, lim)
         if why is None:

@@ -64,6 +64,8 @@ def preconditions(verb: str, w: Any, inp: SafetyInputs, lim: SafetyLimits) -> li
         motor = motor_problem(inp, lim)
         if motor:
             bad.append(f"motor controller: {motor}")
+        if inp.bus_down:
+            bad.append("CAN link down")
     elif verb == "start":
         if not w.engaged:
             out = [WHEELS[i] for i in range(4) if not inp.axis_closed_loop[i]]
