@@ -204,7 +204,7 @@ def role_agent(a) -> dict:
     finally:
         raw_bus.shutdown()
     return {"rtts": rtts, "torque_tx": tx, "steps": steps, "replies": link.replies, "dt": agent.dt,
-            "final_state": agent.sup.state.value}
+            "final_state": agent.supervisor.state.value}
 
 
 def child_main(a) -> int:

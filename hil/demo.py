@@ -112,15 +112,15 @@ def run_demo(manoeuvre: str = "figure-eight", duration: float = 40.0, out: Optio
             result["replies"].append((verb, r.returncode))
             if r.returncode != 0:
                 why = (r.stdout or r.stderr).strip().splitlines()[-1:] or ["no reply"]
-                raise RuntimeError(f"{verb} was not accepted ({why[0]}); supervisor {agent.sup.state.value}, "
-                                   f"{agent.sup.fault_reason or ''}")
+                raise RuntimeError(f"{verb} was not accepted ({why[0]}); supervisor {agent.supervisor.state.value}, "
+                                   f"{agent.supervisor.fault_reason or ''}")
             time.sleep(0.2)
         t0 = time.monotonic()
         while time.monotonic() - t0 < duration:  # until the manoeuvre is over (back to armed) or the duration
             time.sleep(0.25)
-            if agent.plan is None and agent.sup.state.value in ("armed", "faulted", "disarmed"):
+            if agent.plan is None and agent.supervisor.state.value in ("armed", "faulted", "disarmed"):
                 break
-        log(f"  manoeuvre finished after {time.monotonic() - t0:.1f} s, supervisor {agent.sup.state.value}")
+        log(f"  manoeuvre finished after {time.monotonic() - t0:.1f} s, supervisor {agent.supervisor.state.value}")
         subprocess.run(_gs("cmd", "disarm", "--connect", ep, "--vehicle", vehicle, "--timeout", "5"),
                        capture_output=True, text=True, timeout=30)
         time.sleep(0.5)

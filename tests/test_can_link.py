@@ -82,7 +82,7 @@ def flight(tmp_path_factory):
             if k == int(round(at * rc.control_hz)):
                 run.link.submit(verb, t)
         run.agent.step()
-        states.append((t, run.agent.sup.state.value, run.agent.last_out.tau))
+        states.append((t, run.agent.supervisor.state.value, run.agent.last_out.tau))
         if run.log:
             run.log.truth(int(round(t * 1e9)), run.car.plant.x, run.car.tau_cmd)
         for _ in range(n_sub):

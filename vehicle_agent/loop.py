@@ -16,6 +16,7 @@ from dataclasses import dataclass, replace
 from typing import Any, Optional, Protocol
 
 from protocol import messages as msg
+from protocol.timebase import to_ns
 
 from . import controller as ctl
 from . import manoeuvres
@@ -74,7 +75,7 @@ class Agent:
         self.dt = 1.0 / cfg.control_hz
         p = cfg.params
         pfile = manoeuvres.load_params_file(cfg.controller_file)
-        self.cp = replace(manoeuvres.controller_params(pfile, p), beta_feedback=cfg.beta_feedback)
+        self.controller_params = replace(manoeuvres.controller_params(pfile, p), beta_feedback=cfg.beta_feedback)
         self.plans: dict[str, ctl.Plan] = {}
         self.plan_errors: dict[str, str] = {}  # manoeuvres this car cannot fly (no drift equilibrium on its profile)
         for name in MANOEUVRE_VERBS:
@@ -89,19 +90,19 @@ class Agent:
         self.designs = {k: robust_hold.design_plan(pl, p, self.rp, self.dt) for k, pl in self.plans.items()}
         self.rs: Optional[robust_hold.RobustState] = None
         self.limits = limits or safety.load_limits(cfg.safety_file, p)
-        self.sup = safety.initial()
+        self.supervisor = safety.initial()
         self.plan: Optional[ctl.Plan] = None
-        self.cs = ctl.ControllerState()
+        self.controller_state = ctl.ControllerState()
         self.link_t: Optional[float] = None
         self.axes_live = False
         self.meas = Measurements()
         self.gyro_bias = 0.0
         self._calib: list[float] = []
         self.seq: dict[str, int] = {}
-        self.k = 0
+        self.step_count = 0
         self.pose = [0.0, 0.0, 0.0]
         self.est = None
-        self.est_out = None
+        self.estimate = None
         self.beta_int = math.nan
         self._integrator = None
         if cfg.estimator == "ukf":
@@ -123,7 +124,7 @@ class Agent:
         return s
 
     def _t_ns(self, t: float) -> int:
-        return int(round(t * 1e9))
+        return to_ns(t)
 
     def _measure(self, t: float) -> Measurements:
         st = self.io.driver.status
@@ -146,7 +147,7 @@ class Agent:
 
     def _calibrate(self, m: Measurements) -> None:
         """Average the gyro while disarmed and still: the controller wants a bias-corrected r."""
-        if self.sup.state != safety.State.DISARMED or not math.isfinite(m.gyro_z):
+        if self.supervisor.state != safety.State.DISARMED or not math.isfinite(m.gyro_z):
             return
         if math.isfinite(m.u) and abs(m.u) > 0.02:
             self._calib.clear()
@@ -163,10 +164,10 @@ class Agent:
         tau = [x if math.isfinite(x) else 0.0 for x in m.tau_meas]
         self.est.predict(tau, self.step_dt)
         self.est.update_vector((m.gyro_z, m.ax, m.ay, *m.omega))  # NaN = absent
-        self.est_out = self.est.estimate()
+        self.estimate = self.est.estimate()
         if math.isfinite(m.ax) and math.isfinite(m.ay) and math.isfinite(m.r) and math.isfinite(m.u):
             self.beta_int = self._integrator.step(m.ax, m.ay, m.r, m.u, self.step_dt)
-        e = self.est_out
+        e = self.estimate
         c, s = math.cos(self.pose[2]), math.sin(self.pose[2])
         self.pose[0] += (e.u * c - e.v * s) * self.step_dt
         self.pose[1] += (e.u * s + e.v * c) * self.step_dt
@@ -212,13 +213,13 @@ class Agent:
             if sv is None:
                 pc.reply(False, f"unknown verb {v!r}")
                 continue
-            ok, why = safety.accepted(sv, self.sup.state)
+            ok, why = safety.accepted(sv, self.supervisor.state)
             if ok and sv == "start" and v not in self.plans:
                 ok, why = False, f"{v}: {self.plan_errors.get(v, 'no plan')}"
             if not ok:
                 pc.reply(False, why)
                 continue
-            if sv == "stop" and self.plan is not None and self.sup.state == safety.State.RUNNING:
+            if sv == "stop" and self.plan is not None and self.supervisor.state == safety.State.RUNNING:
                 # the operator's stop is the manoeuvre's own stop phase, under running's limits; the
                 # supervisor's ramp comes when the controller is done (notes/stopping.md)
                 pc.reply(True, self._enter_stop(t, "operator stop"))
@@ -229,7 +230,7 @@ class Agent:
                 estop_now = True
                 estop_src = "zenoh"
             if sv == "start":
-                self.plan, self.cs = self.plans[v], ctl.ControllerState()
+                self.plan, self.controller_state = self.plans[v], ctl.ControllerState()
                 self.rs = robust_hold.start(self.plan) if self.cfg.controller == "robust" else None
                 self._ctl_events = [("warn", n) for n in self.plan.notes]
         m = self._measure(t)
@@ -238,37 +239,37 @@ class Agent:
         self._estimate(m)
 
         # controller
-        controlled = self.sup.state == safety.State.STOPPING and self.sup.stop_controlled
-        running = self.sup.state in (safety.State.RUNNING,) or "start" in verbs or controlled
+        controlled = self.supervisor.state == safety.State.STOPPING and self.supervisor.stop_controlled
+        running = self.supervisor.state in (safety.State.RUNNING,) or "start" in verbs or controlled
         stopped = False
         if self.plan is not None and running:
             if controlled:  # the supervisor's controlled stop (link loss): the plan's stop phase brings the car to rest
                 self._enter_stop(t, "supervisor's controlled stop")
-            in_stop = ctl.phase(self.plan, self.cs) == "stop"
+            in_stop = ctl.phase(self.plan, self.controller_state) == "stop"
             u_c = m.u if math.isfinite(m.u) else 0.0
             r_c = m.r if math.isfinite(m.r) else 0.0
-            sub = self.cs.stop.sub if self.cs.stop else None
+            sub = self.controller_state.stop.sub if self.controller_state.stop else None
             if self.rs is not None:
-                e = self.est_out
+                e = self.estimate
                 mr = ctl.Measurement(u_c, r_c, e.beta if e else math.nan, e.beta_std if e else math.nan)
-                self.rs, tau_req = robust_hold.step(self.rp, self.cp, self.designs[self.plan.name], self.rs, mr,
+                self.rs, tau_req = robust_hold.step(self.rp, self.controller_params, self.designs[self.plan.name], self.rs, mr,
                                                     self.step_dt, e.grip if e else math.nan)
-                self.cs = self.rs.inner
+                self.controller_state = self.rs.inner
                 self._ctl_events.extend(self.rs.events)
             else:
-                beta_m = self.est_out.beta if ((self.cp.beta_feedback or in_stop) and self.est_out) else math.nan
-                self.cs, tau_req = ctl.step(self.cp, self.plan, self.cs, ctl.Measurement(u_c, r_c, beta_m),
+                beta_m = self.estimate.beta if ((self.controller_params.beta_feedback or in_stop) and self.estimate) else math.nan
+                self.controller_state, tau_req = ctl.step(self.controller_params, self.plan, self.controller_state, ctl.Measurement(u_c, r_c, beta_m),
                                             self.step_dt)
-            if self.cs.stop and self.cs.stop.sub != sub and sub is not None:
-                self._note(t, f"stop: {sub} -> {self.cs.stop.sub} (u {u_c:.2f} m/s, r {r_c:.2f} rad/s)")
-            stopped = self.cs.done
-            if self.cs.done and "stop" not in verbs and self.sup.state == safety.State.RUNNING:
+            if self.controller_state.stop and self.controller_state.stop.sub != sub and sub is not None:
+                self._note(t, f"stop: {sub} -> {self.controller_state.stop.sub} (u {u_c:.2f} m/s, r {r_c:.2f} rad/s)")
+            stopped = self.controller_state.done
+            if self.controller_state.done and "stop" not in verbs and self.supervisor.state == safety.State.RUNNING:
                 verbs.append("stop")  # the manoeuvre is over (the car at rest): zero torque, stay armed
         else:
             tau_req = (0.0, 0.0, 0.0, 0.0)
 
         st = io.driver.status
-        e = self.est_out
+        e = self.estimate
         beta_s = e.beta if e is not None else 0.0
         if self.cfg.safety_beta == "integrator" and math.isfinite(self.beta_int):
             beta_s = self.beta_int
@@ -282,28 +283,28 @@ class Agent:
             estop=estop_now, estop_source=estop_src, commands=tuple(verbs), controller_stopped=stopped,
             bus_down=io.bus_down,
         )
-        self.sup, out = safety.step(self.sup, inp, self.limits)
+        self.supervisor, out = safety.step(self.supervisor, inp, self.limits)
         self._apply(out, t, estop_now)
         self._answer(pending, out)
-        if self.sup.state not in (safety.State.RUNNING, safety.State.STOPPING):
+        if self.supervisor.state not in (safety.State.RUNNING, safety.State.STOPPING):
             self.plan = self.rs = None
         self._publish(t, out, m, tau_req)
         self.last_out = out
-        self.k += 1
+        self.step_count += 1
         return out
 
     def _enter_stop(self, t: float, why: str) -> str:
         """Jump to the plan's stop segment (recover, brake, rest: vehicle_agent/stop_phase.py), once."""
-        plan, cs = self.plan, self.cs
+        plan, cs = self.plan, self.controller_state
         if cs.done or ctl.phase(plan, cs) == "stop":
             return "stop: already in the stop phase"
         last = max((i for i, g in enumerate(plan.segments) if g.kind == "stop"), default=None)
         if last is None:  # a plan without a stop phase: done, the supervisor ramps to zero
-            self.cs = replace(cs, done=True)
+            self.controller_state = replace(cs, done=True)
             return f"{why}: the plan has no stop phase: ramp to zero torque"
-        self.cs = replace(cs, seg=last, t_seg=0.0, z_u=0.0, z_r=0.0, u_prev=math.nan, r_prev=math.nan, stop=None)
+        self.controller_state = replace(cs, seg=last, t_seg=0.0, z_u=0.0, z_r=0.0, u_prev=math.nan, r_prev=math.nan, stop=None)
         if self.rs is not None:  # the robust hold lets go: its inner (paper) controller flies the stop phase
-            self.rs = replace(self.rs, inner=self.cs, mode="paper")
+            self.rs = replace(self.rs, inner=self.controller_state, mode="paper")
         text = f"{why}: controlled stop (recover from the drift, brake to rest, hold), then zero torque"
         self._note(t, text)
         return text
@@ -344,7 +345,7 @@ class Agent:
 
     def _set_params(self, args: dict) -> tuple[bool, str]:
         allowed = {"beta_feedback": bool, "safety_beta": str, "controller": str}
-        if self.sup.state in (safety.State.RUNNING, safety.State.STOPPING):
+        if self.supervisor.state in (safety.State.RUNNING, safety.State.STOPPING):
             return False, "set-params refused while running"
         bad = [k for k in args if k not in allowed or not isinstance(args[k], allowed[k])]
         if bad:
@@ -355,22 +356,22 @@ class Agent:
             return False, f"set-params: controller must be one of {list(robust_hold.CONTROLLERS)}"
         self.cfg = replace(self.cfg, **args)
         if "beta_feedback" in args:
-            self.cp = replace(self.cp, beta_feedback=args["beta_feedback"])
+            self.controller_params = replace(self.controller_params, beta_feedback=args["beta_feedback"])
         return True, f"set-params: {args}"
 
     # ---------------------------------------------------------- telemetry
     def _publish(self, t: float, out: safety.SafetyOutput, m: Measurements, tau_req) -> None:
-        L = self.link
+        link = self.link
         t_ns = self._t_ns(t)
-        plan, cs = self.plan, self.cs
+        plan, cs = self.plan, self.controller_state
         ph = ctl.phase(plan, cs) if plan is not None else "idle"
         if self.rs is not None:  # the reference actually flown (moved where the commanded drift is not feasible)
             ref = robust_hold.reference(self.rs)
         else:
             ref = ctl.reference(plan, cs) if plan is not None else (0.0, 0.0, 0.0)
-        e = self.est_out
+        e = self.estimate
         fin = lambda x: x if (x is not None and math.isfinite(x)) else None
-        L.publish(msg.State(
+        link.publish(msg.State(
             t_ns=t_ns, seq=self._next_seq("state"), phase=ph, ref=msg.Ref(u=ref[0], beta=ref[1], r=ref[2]),
             u=fin(m.u), r=fin(m.r),
             beta_est=fin(e.beta) if e else None, beta_std=fin(e.beta_std) if e else None,
@@ -378,32 +379,32 @@ class Agent:
             r_est=fin(e.r) if e else None,
             X=self.pose[0] if e else None, Y=self.pose[1] if e else None, psi=self.pose[2] if e else None,
             safety_state=out.state.value))
-        L.publish(msg.TorqueCmd(t_ns=t_ns, seq=self._next_seq("torque_cmd"), tau=list(out.tau)))
+        link.publish(msg.TorqueCmd(t_ns=t_ns, seq=self._next_seq("torque_cmd"), tau=list(out.tau)))
         st = self.io.driver.status
-        L.publish(msg.Feedback(t_ns=t_ns, seq=self._next_seq("feedback"),
+        link.publish(msg.Feedback(t_ns=t_ns, seq=self._next_seq("feedback"),
                                tau_meas=[s.tau_meas if math.isfinite(s.tau_meas) else 0.0 for s in st],
                                wheel_speed=[s.omega if math.isfinite(s.omega) else 0.0 for s in st],
                                axis_state=[int(s.axis_state) for s in st],
                                axis_error=[int(s.axis_error) for s in st]))
         prev = self.last_out.state if self.last_out else None
-        if out.events or out.state != prev or self.k % self.cfg.can_stats_every == 0:
+        if out.events or out.state != prev or self.step_count % self.cfg.can_stats_every == 0:
             ev = out.events[-1] if out.events else None
-            L.publish(msg.Safety(t_ns=t_ns, seq=self._next_seq("safety"), state=out.state.value,
-                                 reason=self.sup.fault_reason or (ev.reason if ev else out.state.value),
+            link.publish(msg.Safety(t_ns=t_ns, seq=self._next_seq("safety"), state=out.state.value,
+                                 reason=self.supervisor.fault_reason or (ev.reason if ev else out.state.value),
                                  event=ev.kind if ev else None))
         for level, text in self._ctl_events:
-            L.publish(msg.Event(t_ns=t_ns, seq=self._next_seq("event"), level=level, source="controller", text=text))
+            link.publish(msg.Event(t_ns=t_ns, seq=self._next_seq("event"), level=level, source="controller", text=text))
         self._ctl_events = []
         for ev in out.events:
             level = "error" if ev.to_state == safety.State.FAULTED else (
                 "warn" if ev.kind in (safety.Kind.REFUSED, safety.Kind.LINK) else "info")
-            L.publish(msg.Event(t_ns=t_ns, seq=self._next_seq("event"), level=level, source="safety",
+            link.publish(msg.Event(t_ns=t_ns, seq=self._next_seq("event"), level=level, source="safety",
                                 text=f"{ev.from_state.value} -> {ev.to_state.value}: {ev.reason} [{ev.kind}]"))
-        if self.k % self.cfg.can_stats_every == 0:
+        if self.step_count % self.cfg.can_stats_every == 0:
             s = self.io.stats
             el = max(t, self.dt)
             ages = [None if x.hb_t is None else max(0.0, (t - x.hb_t) * 1e3) for x in st]
-            L.publish(msg.CanStats(t_ns=t_ns, seq=self._next_seq("can_stats"), rx_frames=s.rx_frames,
+            link.publish(msg.CanStats(t_ns=t_ns, seq=self._next_seq("can_stats"), rx_frames=s.rx_frames,
                                    tx_frames=s.tx_frames, rx_errors=dict(s.rx_errors), error_frames=s.error_frames,
                                    bus_load=(s.rx_bits + s.tx_bits) / el / 1e6, age_ms=ages,
                                    tx_errors=s.tx_errors, rx_dropped=self.io.rx_dropped()))
@@ -414,7 +415,7 @@ class Agent:
         if self.stopped:
             return
         t = self.clock.now()
-        self.sup, out = safety.step(self.sup, safety.SafetyInputs(t=max(t, self.sup.t or t), shutdown=True),
+        self.supervisor, out = safety.step(self.supervisor, safety.SafetyInputs(t=max(t, self.supervisor.t or t), shutdown=True),
                                     self.limits)
         self.io.send(self.io.driver.disarm_frames(), t)
         self.axes_live = False

@@ -84,7 +84,7 @@ class MatrixInjector(FaultInjector):
                     self.replies.append((t, verb, ok, why))
             pend = getattr(r.agent_bus, "pending", None)
             axes = r.car.axes
-            self.ticks.append(Tick(t, r.agent_alive, r.agent.sup.state.value, tuple(ax.enabled for ax in axes),
+            self.ticks.append(Tick(t, r.agent_alive, r.agent.supervisor.state.value, tuple(ax.enabled for ax in axes),
                                    tuple(int(ax.axis_error) for ax in axes), pend() if pend else 0, wall))
         self._evidence(t)
         n_before = len(self.history)

@@ -12,6 +12,8 @@ import os
 import struct
 from typing import Optional, Sequence
 
+from protocol.timebase import to_ns
+
 from .log import (
     _CLOSED_LOOP, _IDLE, _SET_AXIS_STATE, _SET_INPUT_TORQUE, LoggedFrame, ReplayError, ReplayLog, agent_sent,
 )
@@ -194,7 +196,7 @@ def read_capture(path: str, control_hz: Optional[int] = None, commands: Optional
         return k / hz + phase
 
     def ns(k: int) -> int:
-        return int(round(t_of(k) * 1e9))
+        return to_ns(t_of(k))
 
     frames: list[LoggedFrame] = []
     k_seen = []
@@ -205,7 +207,7 @@ def read_capture(path: str, control_hz: Optional[int] = None, commands: Optional
         k = int(round(x)) if tx else int(math.ceil(x - 1e-6))
         k_seen.append(k)
         frames.append(LoggedFrame(ns(k), int(m.arbitration_id), data, "tx" if tx else "rx", bool(m.is_error_frame),
-                                  bool(m.is_extended_id), bool(m.is_remote_frame), int(round(m.timestamp * 1e9))))
+                                  bool(m.is_extended_id), bool(m.is_remote_frame), to_ns(m.timestamp)))
     # the agent stepped once before the first frame it saw (in lockstep: at t = 0, before the car spoke)
     ks = list(range(min(k_seen) - 1, max(k_seen) + 1))
     notes = [f"capture: {len(frames)} frames, steps inferred on a {hz} Hz grid"
@@ -227,7 +229,7 @@ def read_capture(path: str, control_hz: Optional[int] = None, commands: Optional
     hb_every = max(1, int(round(hz / heartbeat_hz)))
     cmds: list[tuple[int, str, dict]] = [(ns(k), "heartbeat", {}) for k in ks if k % hb_every == 0]
     if commands:
-        extra = [(int(round(t_of(int(round((t - phase) * hz))) * 1e9)), v, {}) for v, t in commands]
+        extra = [(to_ns(t_of(int(round((t - phase) * hz)))), v, {}) for v, t in commands]
         notes.append("commands as given: " + ", ".join(f"{v}@{t / 1e9:.3f}" for t, v, _ in extra))
     else:
         extra = _infer_commands(txs, scenario or "circle")
