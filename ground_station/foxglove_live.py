@@ -23,6 +23,7 @@ import json
 from typing import Any, Optional, Union
 
 from protocol import messages as m
+from protocol.mcap_writer import schema_bytes
 
 DEFAULT_PORT = 8765
 DEFAULT_HOST = "127.0.0.1"
@@ -30,15 +31,6 @@ DEFAULT_HOST = "127.0.0.1"
 
 class FoxgloveLiveError(RuntimeError):
     """The server could not start (port in use, unknown host, foxglove-sdk missing)."""
-
-
-def _schema_bytes(schema_name: str, schema: Union[dict, bytes, str, None]) -> bytes:
-    """The JSON Schema as the MCAP writer registers it: None means protocol.messages' schema of that name."""
-    if schema is None:
-        schema = m.json_schema(schema_name)
-    if isinstance(schema, dict):
-        return json.dumps(schema, separators=(",", ":")).encode("utf-8")
-    return schema.encode("utf-8") if isinstance(schema, str) else bytes(schema)
 
 
 def _json_bytes(data: Union[bytes, dict]) -> bytes:
@@ -77,7 +69,7 @@ class FoxgloveLive:
 
     def _open(self, topic: str, schema_name: str, schema: Union[dict, bytes, str, None]) -> Any:
         fox = self._fox
-        sch = fox.Schema(name=schema_name, encoding=m.SCHEMA_ENCODING, data=_schema_bytes(schema_name, schema))
+        sch = fox.Schema(name=schema_name, encoding=m.SCHEMA_ENCODING, data=schema_bytes(schema_name, schema))
         ch = fox.Channel(topic, schema=sch, message_encoding=m.MESSAGE_ENCODING, context=self._ctx)
         self._channels[topic] = ch.base  # log() on the Rust channel: no per-message type dispatch
         return ch.base

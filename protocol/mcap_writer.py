@@ -61,6 +61,16 @@ def _writer_internals(w: Writer):
         return None
     return stats, cb
 
+def schema_bytes(schema_name: str, schema: Union[dict, bytes, str, None]) -> bytes:
+    """A channel's JSON Schema as it goes into the log (and to a live Foxglove client): None means
+    protocol.messages' schema of that name (MessageError if there is none); a dict is compact JSON."""
+    if schema is None:
+        schema = _messages.json_schema(schema_name)
+    if isinstance(schema, dict):
+        return json.dumps(schema, separators=(",", ":")).encode("utf-8")
+    return schema.encode("utf-8") if isinstance(schema, str) else bytes(schema)
+
+
 class McapLogWriter:
     """Append-only MCAP writer whose open chunk is bounded in time and size.
 
@@ -386,21 +396,14 @@ class McapLogWriter:
     def _register(self, topic: str, schema_name: str, schema: Union[dict, bytes, str, None]) -> tuple[int, str]:
         if not isinstance(topic, str) or not topic:
             raise McapLogError(f"topic must be a non-empty str, got {topic!r}")
-        if schema is None:
-            try:
-                schema = _messages.json_schema(schema_name)
-            except _messages.MessageError:
-                raise McapLogError(f"{topic}: no schema given and {schema_name!r} is not a known schema") from None
-        if isinstance(schema, dict):
-            schema_bytes = json.dumps(schema, separators=(",", ":")).encode("utf-8")
-        elif isinstance(schema, str):
-            schema_bytes = schema.encode("utf-8")
-        else:
-            schema_bytes = bytes(schema)
-        key = (schema_name, schema_bytes)
+        try:
+            sb = schema_bytes(schema_name, schema)
+        except _messages.MessageError:
+            raise McapLogError(f"{topic}: no schema given and {schema_name!r} is not a known schema") from None
+        key = (schema_name, sb)
         sid = self._schema_ids.get(key)
         if sid is None:
-            sid = self._w.register_schema(schema_name, _messages.SCHEMA_ENCODING, schema_bytes)
+            sid = self._w.register_schema(schema_name, _messages.SCHEMA_ENCODING, sb)
             self._schema_ids[key] = sid
         cid = self._w.register_channel(topic, _messages.MESSAGE_ENCODING, sid)
         self._channels[topic] = (cid, schema_name)
