@@ -98,8 +98,12 @@ class RunLog:
             self._flush_frames()  # at the clock they were logged at
         self.t_s = t_ns * 1e-9
         seq = self.seq(self.k_truth)
+        # the plant's state is a numpy array: one tolist() gives Python floats, which msgspec writes natively
+        # (numpy scalars would each go through its enc_hook: ~10 calls a record, a fifth of a hil sim's CPU)
+        x = x.tolist() if hasattr(x, "tolist") else list(x)
+        if hasattr(tau_cmd, "tolist"):
+            tau_cmd = tau_cmd.tolist()
         X, Y, psi, u, v = x[0], x[1], x[2], x[3], x[4]
-        # x[6:10] and tau_cmd as they come: msgspec writes a list or tuple as is, a numpy array through its tolist()
         data = msg.HilTruth.json_bytes(t_ns, seq, X, Y, psi, u, v, x[5], math.atan2(v, u), x[6:10], tau_cmd)
         w = self.w
         w.write_encoded(self.k_truth, "drift.HilTruth", data, t_ns, seq, msg.HilTruth.schema_json)

@@ -42,14 +42,15 @@ def run_sim(scenario: str, out: str, seed: int = 0, noise: bool = True, vehicle_
 
     def on_record(rec: lockstep.Record) -> None:
         t_ns = to_ns(rec.t)
-        log.truth(t_ns, rec.x, rec.tau_cmd)
-        u, b, r = rec.ref
+        tau = [float(t) for t in rec.tau_cmd]  # Python floats: msgspec writes them natively, numpy scalars
+        log.truth(t_ns, rec.x, tau)            # would each take its enc_hook (a fifth of hil sim's CPU)
+        u, b, r = (float(v) for v in rec.ref)
         # the bytes of State(...).encode() / TorqueCmd(...).encode()
         seq = log.seq("state")
-        log.telemetry_json(State, state_json(t_ns, seq, rec.phase, Ref(u, b, r), rec.u_m, rec.r_m, None, None, None,
-                                             None, None, None, None, None, None, "running"), t_ns, seq)
+        log.telemetry_json(State, state_json(t_ns, seq, rec.phase, Ref(u, b, r), float(rec.u_m), float(rec.r_m), None,
+                                             None, None, None, None, None, None, None, None, "running"), t_ns, seq)
         seq = log.seq("torque_cmd")
-        log.telemetry_json(TorqueCmd, torque_json(t_ns, seq, rec.tau_cmd), t_ns, seq)
+        log.telemetry_json(TorqueCmd, torque_json(t_ns, seq, tau), t_ns, seq)
         if progress and rec.t >= next_tick[0]:
             progress(rec.t, total)
             next_tick[0] += 5.0
