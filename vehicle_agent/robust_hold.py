@@ -424,7 +424,8 @@ def _kick(rp: RobustParams, cp: ctl.ControllerParams, s: RobustState, seg: ctl.S
 def step(rp: RobustParams, cp: ctl.ControllerParams, designs: Sequence[Optional[HoldDesign]], s: RobustState,
          m: ctl.Measurement, dt: float, grip: float = math.nan) -> tuple[RobustState, Vec4]:
     """One control period of the robust controller: (new state, tau_cmd). grip: the UKF's grip scale k."""
-    s = replace(s, events=())
+    if s.events:  # most periods raise none: skip the copy
+        s = replace(s, events=())
     plan = s.plan
     if s.mode != "lq":
         k0 = s.inner.seg
