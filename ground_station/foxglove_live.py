@@ -19,7 +19,6 @@ The server has its own foxglove.Context, so nothing else in the process
 """
 from __future__ import annotations
 
-import json
 from typing import Any, Optional, Union
 
 from protocol import messages as m
@@ -34,9 +33,10 @@ class FoxgloveLiveError(RuntimeError):
 
 
 def _json_bytes(data: Union[bytes, dict]) -> bytes:
+    """A dict in the MCAP writer's encoding (protocol.messages.dumps), so live and logged bytes are the same."""
     if data.__class__ is bytes:
         return data  # type: ignore[return-value]
-    return json.dumps(data, separators=(",", ":"), allow_nan=False).encode("ascii")
+    return m.dumps(data)
 
 
 class FoxgloveLive:

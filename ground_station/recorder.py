@@ -222,12 +222,13 @@ class LogSink:
         self.stats.derived += 1
 
     def _fox_log(self, vid: str, t: int, level: str, text: str, name: str) -> None:
-        log = m.foxglove_log(t, level, text, name=name)
+        log = m.dumps(m.foxglove_log(t, level, text, name=name))  # encoded once, for the live view and MCAP
+        topic = keys.foxglove_topic(vid, "log")
         if self.live is not None:
-            self.live.publish(keys.foxglove_topic(vid, "log"), _FOX_LOG, None, log, t)
+            self.live.publish(topic, _FOX_LOG, None, log, t)
         if self.w is None:
             return
-        self.w.write(keys.foxglove_topic(vid, "log"), _FOX_LOG, None, log, t)
+        self.w.write_encoded(topic, _FOX_LOG, log, t)
         self.stats.derived += 1
 
     # recorder events
@@ -241,13 +242,14 @@ class LogSink:
             self.out(f"ground-station: {text}")
         ev = m.Event(t_ns=t, seq=self._ev_seq, level=level, source="ground-station", text=text)
         self._ev_seq += 1
+        data, log = ev.encode(), m.dumps(m.foxglove_log(t, level, text, name="ground-station"))  # once, for both
         if self.live is not None:
-            self.live.publish(GS_EVENT_TOPIC, ev.schema_name, type(ev).schema_json, ev.encode(), t)
-            self.live.publish(GS_LOG_TOPIC, _FOX_LOG, None, m.foxglove_log(t, level, text, name="ground-station"), t)
+            self.live.publish(GS_EVENT_TOPIC, ev.schema_name, type(ev).schema_json, data, t)
+            self.live.publish(GS_LOG_TOPIC, _FOX_LOG, None, log, t)
         if self.w is not None:
             try:
-                self.w.write_message(GS_EVENT_TOPIC, ev, t)
-                self.w.write(GS_LOG_TOPIC, _FOX_LOG, None, m.foxglove_log(t, level, text, name="ground-station"), t)
+                self.w.write_encoded(GS_EVENT_TOPIC, ev.schema_name, data, t, ev.seq, type(ev).schema_json)
+                self.w.write_encoded(GS_LOG_TOPIC, _FOX_LOG, log, t)
             except Exception:
                 self.stats.write_errors += 1
         if self.view is not None:
