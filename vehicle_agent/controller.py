@@ -158,6 +158,13 @@ def reference(plan: Plan, s: ControllerState) -> tuple[float, float, float]:
     return (seg.u, seg.beta, seg.r)
 
 
+def pulse_command(pl: Pulse, r: float) -> Vec4:
+    """The pulse's raw torques: right wheels +diff, left -diff for a CCW target r > 0 (mirrored for r < 0)."""
+    d = math.copysign(pl.diff, r)
+    c = pl.common
+    return (c - d, c + d, c - d, c + d)
+
+
 def _raw_command(cp: ControllerParams, seg: Segment, s: ControllerState, m: Measurement, dt: float):
     """Raw torque request for this segment and updated integrators."""
     g = seg.gains or cp.gains
@@ -170,10 +177,7 @@ def _raw_command(cp: ControllerParams, seg: Segment, s: ControllerState, m: Meas
             t = sat(cp.acc_kp * e + cp.acc_ki * z, cp.acc_tau_max)
         return (t, t, t, t), z, 0.0
     if seg.kind == "pulse":
-        pl = seg.pulse or cp.pulse
-        d = math.copysign(pl.diff, seg.r)
-        c = pl.common
-        return (c - d, c + d, c - d, c + d), 0.0, 0.0
+        return pulse_command(seg.pulse or cp.pulse, seg.r), 0.0, 0.0
     if seg.kind == "hold":
         e_u = seg.u - m.u
         e_r = seg.r - m.r

@@ -395,7 +395,13 @@ def _grip_check(rp: RobustParams, d: HoldDesign, s: RobustState, seg: ctl.Segmen
                    events=s.events + (ev,))
 
 
-def _kicking(rp: RobustParams, s: RobustState, seg: ctl.Segment, m: ctl.Measurement) -> bool:
+def _new_hold(s: RobustState) -> RobustState:
+    """A new segment: the capture starts again, with nothing of the last hold's per-hold state."""
+    return replace(s, mode="paper", z=(0.0, 0.0, 0.0), sat_t=0.0, infeasible=False, beta_prev=math.nan,
+                   beta_rate=0.0, grip_checked=False, aborts=0, t_abort=-math.inf, r_floor=math.nan, kick_t=math.nan)
+
+
+def _kicking(rp: RobustParams, seg: ctl.Segment, m: ctl.Measurement) -> bool:
     """The capture has not slid: |beta| still below kick_frac of the reference, |r| below kick_r_max."""
     return (math.isfinite(m.beta) and abs(m.beta) < rp.kick_frac * abs(seg.beta) and abs(m.r) < rp.kick_r_max
             and seg.beta * seg.r < 0)  # a drift: beta opposite to r
@@ -408,11 +414,9 @@ def _kick(rp: RobustParams, cp: ctl.ControllerParams, s: RobustState, seg: ctl.S
     t = s.inner.t_seg
     if rp.kick_max_s <= 0 or t < rp.kick_after_s or s.kick_t == math.inf:
         return s, tau, False
-    if not _kicking(rp, s, seg, m) or (not math.isnan(s.kick_t) and s.kick_t >= rp.kick_max_s):
+    if not _kicking(rp, seg, m) or (not math.isnan(s.kick_t) and s.kick_t >= rp.kick_max_s):
         return replace(s, kick_t=math.inf), tau, False   # slid (or never needed it): done for this hold
-    pl = seg.pulse or cp.pulse
-    d = math.copysign(pl.diff, seg.r)
-    tau_k = ctl.limit(cp, tau_prev, (pl.common - d, pl.common + d, pl.common - d, pl.common + d), dt)
+    tau_k = ctl.limit(cp, tau_prev, ctl.pulse_command(seg.pulse or cp.pulse, seg.r), dt)
     events = s.events
     if math.isnan(s.kick_t):
         events += (("info", f"capture has not slid (beta {math.degrees(m.beta):.1f} deg, {t:.2f} s into the "
@@ -433,9 +437,7 @@ def step(rp: RobustParams, cp: ctl.ControllerParams, designs: Sequence[Optional[
         inner, tau = ctl.step(cp, plan, s.inner, m, dt)
         s = replace(s, inner=inner)
         if inner.seg != k0:  # a new segment: the capture starts again
-            s = replace(s, mode="paper", z=(0.0, 0.0, 0.0), sat_t=0.0, infeasible=False, beta_prev=math.nan,
-                        beta_rate=0.0, grip_checked=False, aborts=0, t_abort=-math.inf, r_floor=math.nan,
-                        kick_t=math.nan)
+            s = _new_hold(s)
         if inner.done or plan.segments[inner.seg].kind != "hold" or designs[inner.seg] is None:
             return s, tau
         seg = plan.segments[inner.seg]
@@ -478,9 +480,7 @@ def step(rp: RobustParams, cp: ctl.ControllerParams, designs: Sequence[Optional[
     if inner.done or inner.seg != k0:
         e_last = (m.u - plan.segments[k0].u, _wrap(m.beta - plan.segments[k0].beta), m.r - plan.segments[k0].r)
         s = _learn(rp, replace(s, inner=inner), k0, e_last) if rp.learn else replace(s, inner=inner)
-        s = replace(s, mode="paper", z=(0.0, 0.0, 0.0), sat_t=0.0, infeasible=False, beta_prev=math.nan,
-                    beta_rate=0.0, grip_checked=False, aborts=0, t_abort=-math.inf, r_floor=math.nan,
-                        kick_t=math.nan)
+        s = _new_hold(s)
         # the next segment's first period runs the paper's law (pulse / stop) from the current command
         inner, tau = ctl.step(cp, s.plan, inner, m, dt)
         return replace(s, inner=inner), tau
