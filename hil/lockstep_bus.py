@@ -5,7 +5,10 @@ per receiver (~7.5 us a frame here, and a lock per call). In lockstep both
 ends run on one thread and one simulated clock, so a plain deque per member
 is enough: `send` appends the same Message object to every other member's
 deque, `recv` pops. Receivers must treat messages as read-only (the agent and
-the emulators only read them).
+the emulators only read them). Like python-can's virtual bus, `send` stamps the
+frame with `time.time()`: the agent tells frames queued before a link loss
+from new ones by that stamp (vehicle_agent/can_io.py), as it does with the
+kernel's receive timestamps on SocketCAN.
 
 Registered as python-can interface "lockstep" (pyproject entry point), so it
 is opened like any other: `can.Bus(interface="lockstep", channel="x")`, or
@@ -14,6 +17,7 @@ keep python-can's `virtual` bus.
 """
 from __future__ import annotations
 
+import time
 from collections import deque
 from typing import Optional
 
@@ -43,6 +47,7 @@ class LockstepBus(can.BusABC):
     def send(self, msg: can.Message, timeout: Optional[float] = None) -> None:
         if not self._open:
             raise can.CanOperationError("lockstep bus is shut down")
+        msg.timestamp = time.time()
         for append in self._targets:
             append(msg)
 

@@ -2,7 +2,8 @@
 
 SocketCAN's behaviour (tests/vm/README.md, pinned on a real vcan0 in tests/vm/vcan/) is reproduced by a
 bus wrapper: while the link is down every send raises CanOperationError(ENETDOWN), the next receive raises
-it once, and nothing is delivered. Checked here, on the agent's real loop flying a circle:
+it once, then the frames already queued on the socket before the loss are still delivered (the kernel keeps
+them), and nothing new crosses. Checked here, on the agent's real loop flying a circle:
 
 - the supervisor faults in the same control step the link is seen down (kind "bus"), torque zero then,
   without waiting for the IMU (50 ms) or motor heartbeats (100 ms) to go stale;
@@ -39,6 +40,7 @@ class LinkDownBus(can.BusABC):
     def __init__(self, inner: can.BusABC, clock, t_down: float, t_up: float):
         self.inner, self.clock, self.t_down, self.t_up = inner, clock, t_down, t_up
         self._flagged = False
+        self._queued: list = []  # on the socket when the link went down: delivered after the error
         super().__init__(channel="link-down")
 
     def _down(self) -> bool:
@@ -51,12 +53,14 @@ class LinkDownBus(can.BusABC):
 
     def _recv_internal(self, timeout):
         if self._down():
-            while self.inner.recv(timeout=0.0) is not None:  # nothing crosses a downed link
-                pass
             if not self._flagged:
                 self._flagged = True
+                while (m := self.inner.recv(timeout=0.0)) is not None:  # sent before the loss: kept
+                    self._queued.append(m)
                 raise can.CanOperationError("Error receiving: Network is down", errno.ENETDOWN)
-            return None, False
+            while self.inner.recv(timeout=0.0) is not None:  # nothing new crosses a downed link
+                pass
+            return (self._queued.pop(0) if self._queued else None), False
         self._flagged = False
         return self.inner.recv(timeout=timeout), False
 

@@ -13,13 +13,19 @@ A link that goes down (ENETDOWN: `ip link set can0 down`, a USB adapter
 unplugged) is reported at once: `bus_down` is set by the first send or
 receive that fails with it, the supervisor faults on it in the same step
 (it does not wait for the IMU or the motor heartbeats to go stale), and it
-clears when a frame is received or sent again; `take_link_returned()` then
-tells the loop once, so it re-sends the axes' idle state.
+clears when a frame is sent again or a frame *newer than the loss* is
+received; `take_link_returned()` then tells the loop once, so it re-sends
+the axes' idle state. A downed SocketCAN interface keeps the frames already
+queued on the agent's socket and delivers them after the ENETDOWN: those are
+older than the moment the loss was seen (the kernel's receive timestamps and
+`time.time()` are both CLOCK_REALTIME) and say nothing about the link (a VM
+tier run saw the link "back" one step after it went down, from such a frame).
 """
 from __future__ import annotations
 
 import errno
 import os
+import time
 from collections import Counter
 from dataclasses import dataclass, field
 from typing import Callable, Optional, Sequence
@@ -136,6 +142,7 @@ class CanIO:
         self.bus_down = False  # the last send/recv said the link is down (LINK_DOWN_ERRNOS)
         self.bus_down_reason = ""
         self.bus_down_count = 0  # times the link went down
+        self._down_wall = 0.0  # time.time() when the loss was seen: older received frames were queued before it
         self._link_returned = False  # latched until take_link_returned()
         self._sock = can_socket.raw_socket(bus)
         # a second of the bus in the kernel, for a loop that stalls (can_socket); None: no kernel socket
@@ -147,6 +154,7 @@ class CanIO:
             self.bus_down = True
             self.bus_down_count += 1
             self.bus_down_reason = f"CAN link down ({errno.errorcode.get(code, code)}: {e})"
+            self._down_wall = time.time()
 
     def _up(self) -> None:
         self.bus_down = False
@@ -178,7 +186,7 @@ class CanIO:
                 break
             if msg is None:
                 break
-            if self.bus_down:
+            if self.bus_down and not 0.0 < msg.timestamp <= self._down_wall:  # not queued before the loss
                 self._up()
             n += 1
             handle(msg, t)

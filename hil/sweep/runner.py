@@ -115,8 +115,11 @@ def run_tasks(specs: Iterable[dict], keep: str, on_result: Callable[[dict, dict]
     """Run every spec as a Ray task, at most `in_flight` at a time; on_result(spec, result) as each finishes.
 
     Returns the specs whose task failed for good (worker died more than max_retries times, node lost,
-    cancelled) with Ray's reason: they get no row, so the next invocation tries them again. On
-    KeyboardInterrupt the tasks in flight are cancelled and the interrupt re-raised.
+    cancelled) with Ray's reason: they get no row, so the next invocation tries them again. A
+    KeyboardInterrupt passes through untouched: the tasks in flight end with the driver's job
+    (`disconnect`: Ray kills a finished job's workers on every node). They are not `ray.cancel`led:
+    a cancel racing the task's own reply aborts the driver inside Ray (Check failed:
+    it != submissible_tasks_.end(), ray-project/ray#54798), seen on a Ctrl-C in CI with Ray 2.61.
     """
     import ray
     from ray.exceptions import RayError
@@ -135,24 +138,16 @@ def run_tasks(specs: Iterable[dict], keep: str, on_result: Callable[[dict, dict]
                 return
             pending[task.remote(spec, keep)] = spec
 
-    try:
-        refill()
-        while pending:
-            done, _ = ray.wait(list(pending), num_returns=1, timeout=poll_s)
-            for ref in done:
-                spec = pending.pop(ref)
-                try:
-                    res = ray.get(ref)
-                except RayError as e:
-                    lost.append((spec, f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"))
-                else:
-                    on_result(spec, res)
-            refill()
-    except KeyboardInterrupt:
-        for ref in pending:
+    refill()
+    while pending:
+        done, _ = ray.wait(list(pending), num_returns=1, timeout=poll_s)
+        for ref in done:
+            spec = pending.pop(ref)
             try:
-                ray.cancel(ref, force=True)
-            except Exception:  # noqa: BLE001 -- best effort while stopping
-                pass
-        raise
+                res = ray.get(ref)
+            except RayError as e:
+                lost.append((spec, f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"))
+            else:
+                on_result(spec, res)
+        refill()
     return lost
