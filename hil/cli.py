@@ -5,6 +5,7 @@ import argparse
 import sys
 
 from protocol import argtypes as at
+from protocol import keys
 from protocol.cli import OneLineParser, add_debug_flag, guarded
 from vehicle_agent import argtypes as car_types
 
@@ -196,7 +197,7 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Run a manoeuvre with the vehicle agent's control loop and the emulated motor "
                        "controllers and IMU exchanging real CAN frames on an in-process bus, on one simulated "
                        "clock. Logs truth, telemetry and every CAN frame to MCAP; prints the paper's table.")
-    p.add_argument("scenario", choices=["circle", "figure-eight", "sysid"],
+    p.add_argument("scenario", choices=keys.MANOEUVRE_VERBS,
                    help="manoeuvre to fly (sysid: the identification manoeuvre for hil fit)")
     p.add_argument("--seed", type=at.seed, default=0, help="noise seed >= 0 (same seed -> byte-identical log)")
     p.add_argument("--out", type=at.output_file, default="run.mcap", help="MCAP log to write (default run.mcap)")
@@ -226,7 +227,7 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Run plant + emulators + vehicle agent in this process on a python-can virtual "
                        "bus, a ground-station process recording MCAP and streaming to Rerun over loopback Zenoh, "
                        "command the manoeuvre over Zenoh, stop cleanly and print the paper's table.")
-    p.add_argument("--manoeuvre", choices=["circle", "figure-eight", "sysid"], default="figure-eight",
+    p.add_argument("--manoeuvre", choices=keys.MANOEUVRE_VERBS, default="figure-eight",
                    help="what to fly (sysid: the identification manoeuvre for hil fit)")
     p.add_argument("--duration", type=at.positive_float, default=40.0,
                    help="longest time to wait for the manoeuvre [s] (> 0)")

@@ -108,17 +108,6 @@ def _check_nibble(counter: int) -> int:
 
 
 def _pack_vec(name: str, counter: int, xyz: tuple[float, float, float], lsb: float) -> bytes:
-    x, y, z = xyz
-    if (counter.__class__ is int and 0 <= counter <= 15 and x.__class__ is float and y.__class__ is float
-            and z.__class__ is float and x - x == 0.0 and y - y == 0.0 and z - z == 0.0):
-        # fast path, the same arithmetic as to_raw; anything out of range takes the checked loop below
-        try:
-            rx, ry, rz = round(x / lsb), round(y / lsb), round(z / lsb)
-        except OverflowError:  # a finite value so large that value / lsb is inf
-            pass
-        else:
-            if _RAW_MIN <= rx <= _RAW_MAX and _RAW_MIN <= ry <= _RAW_MAX and _RAW_MIN <= rz <= _RAW_MAX:
-                return _U64.pack(counter << 60 | (rz & _MASK) << 40 | (ry & _MASK) << 20 | (rx & _MASK))
     word = int(_check_nibble(counter)) << 60
     for i, (axis, v) in enumerate(zip("xyz", xyz)):
         try:
@@ -429,14 +418,6 @@ def clamp_axes(xyz: Iterable[float], lsb: float) -> tuple[tuple[float, float, fl
     rather than refusing to send.
     """
     lo, hi = _RAW_MIN * lsb, _RAW_MAX * lsb
-    if xyz.__class__ is tuple and len(xyz) == 3:
-        x, y, z = xyz
-        if x.__class__ is float and y.__class__ is float and z.__class__ is float:
-            # min(max(v, lo), hi) written out (NaN passes through and counts as clipped, as below)
-            cx = lo if x < lo else (hi if x > hi else x)
-            cy = lo if y < lo else (hi if y > hi else y)
-            cz = lo if z < lo else (hi if z > hi else z)
-            return (cx, cy, cz), (cx != x or cy != y or cz != z)
     out, sat = [], False
     for v in xyz:
         c = min(max(float(v), lo), hi)

@@ -41,19 +41,11 @@ TELEMETRY_STREAMS: tuple[str, ...] = (
     "event",
     "cmd_reply",
 )
-VERBS: tuple[str, ...] = (
-    "arm",
-    "disarm",
-    "circle",
-    "figure-eight",
-    "sysid",
-    "stop",
-    "estop",
-    "reset",
-    "set-params",
-    "heartbeat",
-)
+# The command verbs, defined here only: messages.Verb, the agent's command desk, the supervisor's mapping
+# (a manoeuvre is the supervisor's "start") and the CLIs' choices are all derived from these tuples.
+MANOEUVRE_VERBS: tuple[str, ...] = ("circle", "figure-eight", "sysid")
 HEARTBEAT_VERB = "heartbeat"
+VERBS: tuple[str, ...] = ("arm", "disarm", *MANOEUVRE_VERBS, "stop", "estop", "reset", "set-params", HEARTBEAT_VERB)
 ROLES_KNOWN: tuple[str, ...] = ("agent", "ground-station", "hil", "recorder")
 
 # Vehicle ids, roles, stream names: one Zenoh chunk made of a conservative
@@ -218,7 +210,7 @@ def parse_key(key: str, strict: bool = True) -> ParsedKey:
 
 
 __all__ = [
-    "TELEMETRY_STREAMS", "VERBS", "HEARTBEAT_VERB", "ROLES_KNOWN", "KeyExprError", "ParsedKey",
+    "TELEMETRY_STREAMS", "VERBS", "MANOEUVRE_VERBS", "HEARTBEAT_VERB", "ROLES_KNOWN", "KeyExprError", "ParsedKey",
     "validate_chunk", "validate_vehicle_id", "telemetry_key", "cmd_key", "heartbeat_key",
     "cmd_reply_key", "alive_key", "hil_truth_key", "can_frames_key", "foxglove_topic",
     "hil_foxglove_topic", "telemetry_wildcard", "cmd_wildcard", "alive_wildcard",

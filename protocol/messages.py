@@ -153,12 +153,11 @@ def D(desc: str, unit: Optional[str] = None, *, length: Optional[int] = None, **
 Phase = Literal["idle", "accelerate", "pulse", "hold", "stop", "sysid"]
 Level = Literal["info", "warn", "error"]
 Direction = Literal["rx", "tx"]
-Verb = Literal["arm", "disarm", "circle", "figure-eight", "sysid", "stop", "estop", "reset", "set-params", "heartbeat"]
+Verb = Literal[keys.VERBS]  # the verbs are defined once, in protocol.keys
 
 PHASES: tuple[str, ...] = typing.get_args(Phase)
 LEVELS: tuple[str, ...] = typing.get_args(Level)
-VERBS: tuple[str, ...] = typing.get_args(Verb)
-assert VERBS == keys.VERBS, "protocol.keys.VERBS and messages.Verb disagree"
+VERBS: tuple[str, ...] = keys.VERBS
 
 Count = Annotated[int, Meta(ge=0)]
 NonNegFloat = Annotated[float, Meta(ge=0.0)]

@@ -107,28 +107,21 @@ _ZERO4 = bytes(4)
 
 
 # --- the codec of the float frames: one implementation each, used by the message classes, the frame
-# builders and the receivers' hot paths alike. The first branch of each is the common case (finite
-# floats within the limits) in as few operations as possible; anything else takes the checked branch,
-# which raises the FrameError that says why (the first bad field, in field order).
+# builders and the receivers alike. A bad field raises the FrameError that says why (the first bad
+# field, in field order): not finite, too large for a float32, or outside its (lo, hi) once rounded.
+
+def _in_range(name: str, v32: float, r: Range) -> None:
+    if not r[0] <= v32 <= r[1]:
+        raise r.error(name, v32)
+
 
 def pack_pair(na: str, nb: str, a, b, ba: Range, bb: Range) -> bytes:
     """Two float32 fields (8 bytes), each finite, representable and within its (lo, hi) after rounding."""
-    if a.__class__ is float and b.__class__ is float and a - a == 0.0 and b - b == 0.0:
-        try:
-            data = _F32x2.pack(a, b)
-        except (OverflowError, struct.error):
-            data = None
-        if data is not None:
-            a32, b32 = _F32x2.unpack(data)
-            if ba[0] <= a32 <= ba[1] and bb[0] <= b32 <= bb[1]:
-                return data
-    da, db = pack_f32(na, a), pack_f32(nb, b)
-    (a32,), (b32,) = _F32.unpack(da), _F32.unpack(db)
-    if not ba[0] <= a32 <= ba[1]:
-        raise ba.error(na, a32)
-    if not bb[0] <= b32 <= bb[1]:
-        raise bb.error(nb, b32)
-    return da + db
+    data = pack_f32(na, a) + pack_f32(nb, b)
+    a32, b32 = _F32x2.unpack(data)
+    _in_range(na, a32, ba)
+    _in_range(nb, b32, bb)
+    return data
 
 
 def unpack_pair(na: str, nb: str, data: bytes, ba: Range, bb: Range) -> tuple[float, float]:
@@ -145,19 +138,8 @@ def unpack_pair(na: str, nb: str, data: bytes, ba: Range, bb: Range) -> tuple[fl
 
 def pack_torque(t, limits: "Limits") -> bytes:
     """Set_Input_Torque's payload: float32 torque in bytes 0-3, bytes 4-7 zero."""
-    r = limits.bounds.tq
-    lo, hi = r[0], r[1]
-    if t.__class__ is float and t - t == 0.0:
-        try:
-            data = _F32.pack(t)
-        except (OverflowError, struct.error):
-            data = None
-        if data is not None and lo <= _F32.unpack(data)[0] <= hi:
-            return data + _ZERO4
     data = pack_f32("torque_nm", t)
-    (t32,) = _F32.unpack(data)
-    if not lo <= t32 <= hi:
-        raise r.error("torque_nm", t32)
+    _in_range("torque_nm", _F32.unpack(data)[0], limits.bounds.tq)
     return data + _ZERO4
 
 

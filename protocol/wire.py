@@ -74,8 +74,6 @@ _F32 = struct.Struct("<f")
 
 
 def check_finite(name: str, value: float) -> float:
-    if value.__class__ is float and value - value == 0.0:  # x - x is 0.0 exactly for every finite float
-        return value
     if not math.isfinite(value):
         raise FrameError(f"{name} is {value!r}", "nan")
     return value

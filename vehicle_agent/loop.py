@@ -15,6 +15,7 @@ import math
 from dataclasses import dataclass, replace
 from typing import Any, Optional, Protocol
 
+from protocol import keys
 from protocol import messages as msg
 from protocol.timebase import to_ns
 
@@ -26,10 +27,6 @@ from .can_io import CanIO
 from .equilibrium import InfeasibleEquilibrium
 from .params import SIM, VehicleParams
 
-MANOEUVRE_VERBS = ("circle", "figure-eight", "sysid")
-# Zenoh verbs -> supervisor verbs
-_SAFETY_VERB = {"arm": "arm", "disarm": "disarm", "stop": "stop", "estop": "estop", "reset": "reset",
-                "circle": "start", "figure-eight": "start", "sysid": "start"}
 
 
 class Clock(Protocol):
@@ -78,7 +75,7 @@ class Agent:
         self.controller_params = replace(manoeuvres.controller_params(pfile, p), beta_feedback=cfg.beta_feedback)
         self.plans: dict[str, ctl.Plan] = {}
         self.plan_errors: dict[str, str] = {}  # manoeuvres this car cannot fly (no drift equilibrium on its profile)
-        for name in MANOEUVRE_VERBS:
+        for name in keys.MANOEUVRE_VERBS:
             try:
                 self.plans[name] = manoeuvres.plan(name, pfile, p, **dict(cfg.plan_overrides))
             except (InfeasibleEquilibrium, manoeuvres.NoSysidTable) as e:  # no nearby drift either, or an
@@ -209,7 +206,7 @@ class Agent:
                 ok, why = self._set_params(pc.cmd.args)
                 pc.reply(ok, why)
                 continue
-            sv = _SAFETY_VERB.get(v)
+            sv = safety.supervisor_verb(v)
             if sv is None:
                 pc.reply(False, f"unknown verb {v!r}")
                 continue

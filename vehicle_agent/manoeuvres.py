@@ -19,6 +19,8 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
+from protocol import keys
+
 from . import equilibrium, sysid
 from .config_check import ParamsError, check_controller_config
 from .controller import ControllerParams, Gains, Plan, Pulse, Segment
@@ -26,7 +28,7 @@ from .stop_phase import StopParams
 from .params import SIM, VehicleParams
 
 DEFAULT_PARAMS_FILE = Path(__file__).with_name("controller_params.toml")
-MANOEUVRES = ("circle", "figure-eight", "sysid")
+MANOEUVRES = keys.MANOEUVRE_VERBS
 
 
 class NoSysidTable(ParamsError):

@@ -36,15 +36,12 @@ class ODriveDriver(MotorDriver):
         # arbitration id -> (cmd, wheel, gear ratio, direction) of the frames handle() reads without
         # building a message; a wheel whose drive train fails od's check stays on the checked path
         self._rx: dict[int, tuple[int, int, float, float]] = {}
-        self._tx_ok: list[bool] = []
         for i, n in enumerate(self.node_ids):
             try:
                 d = self.wheel_dir[i]
                 od.motor_to_wheel_velocity(0.0, self.gear_ratio, d)  # raises ValueError for a bad drive train
             except (ValueError, IndexError):
-                self._tx_ok.append(False)
                 continue
-            self._tx_ok.append(True)
             for cmd in (_HEARTBEAT, _ENCODER, _TORQUES):
                 self._rx[n << 5 | cmd] = (cmd, i, self.gear_ratio, d)
 
@@ -65,15 +62,9 @@ class ODriveDriver(MotorDriver):
 
     def torque_frames(self, wheel_tau: Sequence[float]) -> list[Frame]:
         out = []
-        g, lim, ok = self.gear_ratio, self.limits, self._tx_ok
-        for i, n in enumerate(self.node_ids):
-            d = self.wheel_dir[i]
-            tau = wheel_tau[i]
-            if ok[i] and tau.__class__ is float:
-                m = tau / g * d  # od.wheel_to_motor_torque, drive train checked at construction
-            else:
-                m = float(od.wheel_to_motor_torque(tau, g, d))
-            out.append(od.input_torque_frame(n, m, lim))
+        g, lim = self.gear_ratio, self.limits
+        for n, d, tau in zip(self.node_ids, self.wheel_dir, wheel_tau):
+            out.append(od.input_torque_frame(n, float(od.wheel_to_motor_torque(tau, g, d)), lim))
         return out
 
     def estop_frames(self) -> list[Frame]:

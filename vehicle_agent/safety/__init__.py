@@ -78,10 +78,10 @@ from vehicle_agent.safety.limits import DEFAULT_LIMITS_PATH, SafetyLimits, limit
 from vehicle_agent.safety.states import (VERBS, WHEELS, Event, Kind, SafetyConfigError, SafetyInputError,
                                          SafetyOutput, State, SupervisorState, initial)
 from vehicle_agent.safety.supervisor import check_command, status, step
-from vehicle_agent.safety.verbs import accepted
+from vehicle_agent.safety.verbs import accepted, supervisor_verb
 
 __all__ = [
     "State", "Kind", "Event", "VERBS", "SafetyLimits", "SafetyInputs", "SafetyOutput", "SupervisorState",
     "SafetyInputError", "SafetyConfigError", "initial", "step", "accepted", "check_command", "load_limits",
-    "limits_from_mapping", "status", "DEFAULT_LIMITS_PATH", "WHEELS",
+    "limits_from_mapping", "status", "DEFAULT_LIMITS_PATH", "WHEELS", "supervisor_verb",
 ]

@@ -1,8 +1,9 @@
 """Which operator verb is valid in which state, and what this step's inputs say against it."""
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Optional
 
+from protocol import keys
 from vehicle_agent.safety.checks import envelope_problem, imu_problem, link_problem, motor_problem
 from vehicle_agent.safety.inputs import SafetyInputs
 from vehicle_agent.safety.limits import SafetyLimits
@@ -36,6 +37,14 @@ _STATE_TABLE: dict[tuple[str, State], tuple[bool, str]] = {
     ("reset", State.STOPPING): (False, "stopping; reset after the stop"),
     ("reset", State.FAULTED): (True, "reset: clear the latch and motor errors, disarmed"),
 }
+
+
+def supervisor_verb(command_verb: str) -> Optional[str]:
+    """The supervisor's verb for an operator command (protocol.keys.VERBS): a manoeuvre is "start", the
+    verbs the supervisor shares keep their name, and set-params / heartbeat are not the supervisor's."""
+    if command_verb in keys.MANOEUVRE_VERBS:
+        return "start"
+    return command_verb if command_verb in VERBS else None
 
 
 def accepted(verb: str, state: State) -> tuple[bool, str]:
