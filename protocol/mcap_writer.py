@@ -413,11 +413,7 @@ class McapLogWriter:
         """Caller holds the lock (or is __init__)."""
         try:
             self._sync_fast()
-            if hasattr(self._w, "flush"):  # mcap >= 1.2: ends the chunk and flushes the stream
-                self._w.flush()
-            else:  # pragma: no cover - older mcap
-                self._w._Writer__finalize_chunk()  # type: ignore[attr-defined]
-                self._file.flush()
+            self._w.flush()  # public since mcap 1.2: ends the open chunk and flushes the stream
             if self._fsync:
                 os.fsync(self._file.fileno())
         except Exception as e:
