@@ -243,6 +243,26 @@ class OdriveMessage:
 
 
 @dataclass(frozen=True)
+class _F32Pair(OdriveMessage):
+    """A frame of two float32 fields (DLC 8): PAIR names the fields and the Limits.bounds ranges of each."""
+
+    PAIR: ClassVar[tuple[str, str, str, str]]  # (field a, field b, bounds of a, bounds of b)
+    DLC = 8
+    ACCEPT_DLC = (8,)
+
+    def payload(self, limits=DEFAULT_LIMITS):
+        na, nb, ra, rb = self.PAIR
+        bd = limits.bounds
+        return pack_pair(na, nb, getattr(self, na), getattr(self, nb), getattr(bd, ra), getattr(bd, rb))
+
+    @classmethod
+    def from_payload(cls, node_id, data, limits=DEFAULT_LIMITS):
+        na, nb, ra, rb = cls.PAIR
+        bd = limits.bounds
+        return cls(node_id, *unpack_pair(na, nb, data, getattr(bd, ra), getattr(bd, rb)))
+
+
+@dataclass(frozen=True)
 class Heartbeat(OdriveMessage):
     """Cyclic status from the controller (0x01, DLC 8)."""
 
@@ -326,22 +346,14 @@ class SetAxisState(OdriveMessage):
 
 
 @dataclass(frozen=True)
-class GetEncoderEstimates(OdriveMessage):
+class GetEncoderEstimates(_F32Pair):
     """0x09: motor position [rev] and velocity [rev/s], f32 each."""
 
     pos_rev: float = 0.0
     vel_rev_s: float = 0.0
 
     CMD = Cmd.GET_ENCODER_ESTIMATES
-    DLC = 8
-    ACCEPT_DLC = (8,)
-
-    def payload(self, limits=DEFAULT_LIMITS):
-        return pack_encoder_estimates(self.pos_rev, self.vel_rev_s, limits)
-
-    @classmethod
-    def from_payload(cls, node_id, data, limits=DEFAULT_LIMITS):
-        return cls(node_id, *unpack_encoder_estimates(data, limits))
+    PAIR = ("pos_rev", "vel_rev_s", "pos", "vel")
 
 
 @dataclass(frozen=True)
@@ -385,22 +397,14 @@ class SetInputTorque(OdriveMessage):
 
 
 @dataclass(frozen=True)
-class GetBusVoltageCurrent(OdriveMessage):
+class GetBusVoltageCurrent(_F32Pair):
     """0x17: DC bus voltage [V] and current [A], f32 each."""
 
     voltage_v: float = 0.0
     current_a: float = 0.0
 
     CMD = Cmd.GET_BUS_VOLTAGE_CURRENT
-    DLC = 8
-    ACCEPT_DLC = (8,)
-
-    def payload(self, limits=DEFAULT_LIMITS):
-        return pack_bus_voltage_current(self.voltage_v, self.current_a, limits)
-
-    @classmethod
-    def from_payload(cls, node_id, data, limits=DEFAULT_LIMITS):
-        return cls(node_id, *unpack_bus_voltage_current(data, limits))
+    PAIR = ("voltage_v", "current_a", "volt", "cur")
 
 
 @dataclass(frozen=True)
@@ -422,22 +426,14 @@ class ClearErrors(OdriveMessage):
 
 
 @dataclass(frozen=True)
-class GetTorques(OdriveMessage):
+class GetTorques(_F32Pair):
     """0x1C (0.6 meaning): torque target and estimate [N m], f32 each."""
 
     target_nm: float = 0.0
     estimate_nm: float = 0.0
 
     CMD = Cmd.GET_TORQUES
-    DLC = 8
-    ACCEPT_DLC = (8,)
-
-    def payload(self, limits=DEFAULT_LIMITS):
-        return pack_torques(self.target_nm, self.estimate_nm, limits)
-
-    @classmethod
-    def from_payload(cls, node_id, data, limits=DEFAULT_LIMITS):
-        return cls(node_id, *unpack_torques(data, limits))
+    PAIR = ("target_nm", "estimate_nm", "tq", "est")
 
 
 MESSAGE_TYPES: dict[int, type[OdriveMessage]] = {
