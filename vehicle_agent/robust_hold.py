@@ -307,31 +307,31 @@ def _handover(rp: RobustParams, d: HoldDesign, s: RobustState, m: ctl.Measuremen
                                                f"{s.inner.t_seg:.2f} s into the hold"),))
 
 
-def _lq_raw(rp: RobustParams, cp: ctl.ControllerParams, d: HoldDesign, seg: ctl.Segment, s: RobustState,
-            m: ctl.Measurement, dt: float):
-    """Raw request of the LQ law and its new integrators and beta reference."""
+def _lq_raw(rp: RobustParams, d: HoldDesign, seg: ctl.Segment, beta_ref: float, z_prev, tc, m: ctl.Measurement,
+            dt: float):
+    """Raw request of the LQ law from the current command tc, and its new integrators and beta reference."""
     step_b = math.radians(rp.ramp_deg_s) * dt
-    b_ref = s.beta_ref + max(-step_b, min(step_b, _wrap(seg.beta - s.beta_ref)))
+    b_ref = beta_ref + max(-step_b, min(step_b, _wrap(seg.beta - beta_ref)))
     e = (m.u - seg.u, _wrap(m.beta - b_ref), m.r - seg.r)
-    tc = s.inner.tau_c
-    xi = (*e, *(tc[i] - seg.tau_star[i] for i in range(4)), *s.z)
+    xi = (*e, *(tc[i] - seg.tau_star[i] for i in range(4)), *z_prev)
     w = [-sum(k * x for k, x in zip(row, xi)) for row in d.gain(seg.r)]
     raw = tuple(tc[i] + w[i] * dt for i in range(4))
     zb = (rp.s_zu / rp.s_zbeta_deg * rp.z_max_deg, math.radians(rp.z_max_deg),
           rp.s_zr / rp.s_zbeta_deg * rp.z_max_deg)
-    z = tuple(max(-zb[j], min(zb[j], s.z[j] + e[j] * dt)) for j in range(3))
+    z = tuple(max(-zb[j], min(zb[j], z_prev[j] + e[j] * dt)) for j in range(3))
     return raw, z, b_ref, e
 
 
-def _governor(rp: RobustParams, cp: ctl.ControllerParams, d: HoldDesign, s: RobustState, seg: ctl.Segment, e,
-              tau_c, dt: float) -> RobustState:
-    """Saturation with the error persisting: the drift does not exist here; move |r_ref| towards zero."""
+def _saturated_time(rp: RobustParams, cp: ctl.ControllerParams, sat_t: float, e, tau_c, dt: float) -> float:
+    """How long the torque has been at its limit with the error there (decays when either goes)."""
     sat = any(abs(t) >= cp.tau_max - 1e-6 for t in tau_c)
     err = abs(e[1]) > math.radians(rp.sat_err_deg) or abs(e[2]) > 0.05
-    sat_t = s.sat_t + dt if (sat and err) else max(0.0, s.sat_t - dt)
-    s = replace(s, sat_t=sat_t)
-    if sat_t < rp.sat_s:
-        return s
+    return sat_t + dt if (sat and err) else max(0.0, sat_t - dt)
+
+
+def _governor(rp: RobustParams, d: HoldDesign, s: RobustState, seg: ctl.Segment) -> RobustState:
+    """Saturation has persisted for sat_s (s.sat_t): the drift does not exist here; move |r_ref| towards zero."""
+    sat_t = s.sat_t
     sign = 1.0 if seg.r > 0 else -1.0
     floor = s.r_floor if math.isfinite(s.r_floor) else max(rp.r_min, abs(seg.r) - rp.governor_max_drop)
     r_new = sign * max(floor, abs(seg.r) - rp.governor_step)
@@ -498,11 +498,12 @@ def step(rp: RobustParams, cp: ctl.ControllerParams, designs: Sequence[Optional[
         inner2, tau = ctl.step(cp, s.plan, replace(inner, z_u=0.0, z_r=0.0), m, dt)
         return replace(s, inner=inner2), tau
     d = designs[inner.seg]
-    raw, z, b_ref, e = _lq_raw(rp, cp, d, seg, replace(s, inner=inner), m, dt)
+    raw, z, b_ref, e = _lq_raw(rp, d, seg, s.beta_ref, s.z, inner.tau_c, m, dt)
     tau = ctl.limit(cp, inner.tau_c, raw, dt)
     inner = replace(inner, t_seg=inner.t_seg + dt, tau_c=tau, u_prev=m.u, r_prev=m.r)
-    s = replace(s, inner=inner, z=z, beta_ref=b_ref)
-    s = _governor(rp, cp, d, s, seg, e, tau, dt)
+    s = replace(s, inner=inner, z=z, beta_ref=b_ref, sat_t=_saturated_time(rp, cp, s.sat_t, e, tau, dt))
+    if s.sat_t >= rp.sat_s:
+        s = _governor(rp, d, s, seg)
     return s, tau
 
 
