@@ -49,6 +49,27 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def recorded(mcap: Path, agents) -> Callable[[], bool]:
+    """True once the open recording holds every period each agent published (the recorder's flusher ends
+    a chunk every 0.5 s, so the unfinished file shows them): the event a test waits for before stopping
+    the ground station, instead of a fixed sleep."""
+    import warnings
+
+    def pred() -> bool:
+        if not mcap.exists():
+            return False
+        want = {k: a.periods for a in agents for k in (*(keys.telemetry_key(a.vid, st) for st in AGENT_STREAMS),
+                                                       keys.hil_truth_key(a.vid), keys.can_frames_key(a.vid))}
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # the file is still being written: its tail is unfinished
+            try:
+                got = [topic for topic, _s, _t, _d in read_messages(mcap, topics=list(want))]
+            except Exception:  # noqa: BLE001 -- a chunk caught half-written: not yet
+                return False
+        return all(got.count(k) >= n for k, n in want.items())
+    return pred
+
+
 def wait_until(pred: Callable[[], bool], timeout: float) -> bool:
     end = time.monotonic() + timeout
     while time.monotonic() < end:
@@ -290,7 +311,7 @@ def test_record_commands_and_report_against_a_fake_agent(tmp_path):
         rc_circ, out_circ, _, _ = run_cmd("--config", str(DEPLOY_GS), "--connect", agent.endpoint, "cmd", "circle",
                                           "--arg", "u=2.1", "--timeout", "10")
         assert wait_until(lambda: not agent.publishing, 10)
-        time.sleep(0.4)
+        assert wait_until(recorded(mcap, [agent]), 10)
         hb = agent.heartbeats - hb0
         rc = gs.stop()
     finally:
@@ -401,7 +422,7 @@ def test_two_agents_one_recorder_for_all_vehicles_nothing_crossed(tmp_path):
         for a in agents:
             a.publish_for(1.0)
         assert wait_until(lambda: not any(a.publishing for a in agents), 10)
-        time.sleep(0.3)
+        assert wait_until(recorded(mcap, agents), 10)
         agents[1].close()  # car1's agent goes away while the recorder runs
         assert wait_until(lambda: "car1: agent GONE" in gs.text(), 10), gs.text()
         rc = gs.stop(sig=signal.SIGTERM)
