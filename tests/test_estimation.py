@@ -21,7 +21,7 @@ from vehicle_agent import equilibrium, model
 from vehicle_agent.estimation import (
     BetaIntegrator, SideslipUKF, TuningError, UkfEstimate, UkfMeasurement, UkfTuning,
 )
-from vehicle_agent.estimation.ukf import _VectorMerwePoints
+from vehicle_agent.estimation.ukf_filterpy import _VectorMerwePoints
 from vehicle_agent.params import SIM
 
 DT = 0.005

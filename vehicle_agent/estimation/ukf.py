@@ -54,14 +54,11 @@ from scipy.linalg import eigh
 
 from ..jit import HAVE_NUMBA
 from ..params import SIM, VehicleParams
-from . import ukf_filterpy
 from .linalg import chol_lower
 from .ukf_kernel_filter import _KernelFilter
 from . import ukf_layout
 from .ukf_layout import DIM_Z, IBG, IBX, IBY, IDR, IDU, IK, IR, IU, IV, MEAS_NAMES
 
-# importable from here, as before the split (tests and bench import them from ukf)
-_BatchedUKF, _VectorMerwePoints = ukf_filterpy._BatchedUKF, ukf_filterpy._VectorMerwePoints
 STATE_NAMES = ukf_layout.STATE_NAMES
 
 FLAGS = (
@@ -316,6 +313,9 @@ class SideslipUKF:
         if backend == "kernel":
             self.kf = _KernelFilter(self.n, t, self.pm, params, self._sqrt)
         else:
+            # imported for this backend only: filterpy pulls in scipy.stats, ~1 s of every agent's start-up
+            from . import ukf_filterpy
+
             model = ukf_filterpy.SigmaModel(self.pm, params, t, self.grip)
             self.kf = ukf_filterpy.make_filter(self.n, dt, t, model, self._sqrt, batched)
         self._spread = math.sqrt(self.n + t.alpha ** 2 * (self.n + t.kappa) - self.n)
