@@ -21,10 +21,10 @@ def run_sim(scenario: str, out: str, seed: int = 0, noise: bool = True, vehicle_
     cp = manoeuvres.controller_params(cfg, params)
     robust = None
     if controller == "robust":
-        from vehicle_agent import robust_hold
+        from vehicle_agent import design_cache, robust_hold
 
         rp = robust_hold.robust_params(cfg)
-        robust = (rp, robust_hold.design_plan(plan, params, rp, 1.0 / control_hz))
+        robust = (rp, design_cache.design_plan(plan, params, rp, 1.0 / control_hz))
     elif controller != "paper":
         raise ValueError(f"controller {controller!r}: must be robust or paper")
     sc = lockstep.SimConfig(plant_hz=plant_hz, control_hz=control_hz, seed=seed,

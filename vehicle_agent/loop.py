@@ -20,6 +20,7 @@ from protocol import messages as msg
 from protocol.timebase import to_ns
 
 from . import controller as ctl
+from . import design_cache
 from . import manoeuvres
 from . import robust_hold
 from . import safety
@@ -84,7 +85,7 @@ class Agent:
             raise ValueError(f"controller {cfg.controller!r}: must be one of {', '.join(robust_hold.CONTROLLERS)}")
         # the robust hold's gains, designed now for every hold (never inside a control period)
         self.rp = robust_hold.robust_params(pfile)
-        self.designs = {k: robust_hold.design_plan(pl, p, self.rp, self.dt) for k, pl in self.plans.items()}
+        self.designs = {k: design_cache.design_plan(pl, p, self.rp, self.dt) for k, pl in self.plans.items()}
         self.rs: Optional[robust_hold.RobustState] = None
         self.limits = limits or safety.load_limits(cfg.safety_file, p)
         self.supervisor = safety.initial()
