@@ -153,36 +153,6 @@ def unpack_torque(data: bytes, limits: "Limits") -> float:
     raise r.error("torque_nm", t)
 
 
-def pack_encoder_estimates(pos_rev, vel_rev_s, limits: "Limits") -> bytes:
-    bd = limits.bounds
-    return pack_pair("pos_rev", "vel_rev_s", pos_rev, vel_rev_s, bd.pos, bd.vel)
-
-
-def unpack_encoder_estimates(data: bytes, limits: "Limits") -> tuple[float, float]:
-    bd = limits.bounds
-    return unpack_pair("pos_rev", "vel_rev_s", data, bd.pos, bd.vel)
-
-
-def pack_torques(target_nm, estimate_nm, limits: "Limits") -> bytes:
-    bd = limits.bounds
-    return pack_pair("target_nm", "estimate_nm", target_nm, estimate_nm, bd.tq, bd.est)
-
-
-def unpack_torques(data: bytes, limits: "Limits") -> tuple[float, float]:
-    bd = limits.bounds
-    return unpack_pair("target_nm", "estimate_nm", data, bd.tq, bd.est)
-
-
-def pack_bus_voltage_current(voltage_v, current_a, limits: "Limits") -> bytes:
-    bd = limits.bounds
-    return pack_pair("voltage_v", "current_a", voltage_v, current_a, bd.volt, bd.cur)
-
-
-def unpack_bus_voltage_current(data: bytes, limits: "Limits") -> tuple[float, float]:
-    bd = limits.bounds
-    return unpack_pair("voltage_v", "current_a", data, bd.volt, bd.cur)
-
-
 def pack_heartbeat(axis_error, axis_state, procedure_result, trajectory_done) -> bytes:
     """Heartbeat payload: u32 error, u8 state, u8 procedure result, u8 flags, one reserved zero byte."""
     e, st, res = axis_error, axis_state, procedure_result
@@ -250,16 +220,26 @@ class _F32Pair(OdriveMessage):
     DLC = 8
     ACCEPT_DLC = (8,)
 
-    def payload(self, limits=DEFAULT_LIMITS):
-        na, nb, ra, rb = self.PAIR
+    @classmethod
+    def pack(cls, a, b, limits: Limits = DEFAULT_LIMITS) -> bytes:
+        """The payload of (a, b), checked like the message (the frame builders' and emulators' call)."""
+        na, nb, ra, rb = cls.PAIR
         bd = limits.bounds
-        return pack_pair(na, nb, getattr(self, na), getattr(self, nb), getattr(bd, ra), getattr(bd, rb))
+        return pack_pair(na, nb, a, b, getattr(bd, ra), getattr(bd, rb))
+
+    @classmethod
+    def unpack(cls, data: bytes, limits: Limits = DEFAULT_LIMITS) -> tuple[float, float]:
+        """(a, b) of a payload, checked like the message (the driver's call, without building one)."""
+        na, nb, ra, rb = cls.PAIR
+        bd = limits.bounds
+        return unpack_pair(na, nb, data, getattr(bd, ra), getattr(bd, rb))
+
+    def payload(self, limits=DEFAULT_LIMITS):
+        return self.pack(getattr(self, self.PAIR[0]), getattr(self, self.PAIR[1]), limits)
 
     @classmethod
     def from_payload(cls, node_id, data, limits=DEFAULT_LIMITS):
-        na, nb, ra, rb = cls.PAIR
-        bd = limits.bounds
-        return cls(node_id, *unpack_pair(na, nb, data, getattr(bd, ra), getattr(bd, rb)))
+        return cls(node_id, *cls.unpack(data, limits))
 
 
 @dataclass(frozen=True)
@@ -465,13 +445,13 @@ _ID_ENCODER, _ID_TORQUES, _ID_BUS, _ID_HEARTBEAT, _ID_INPUT_TORQUE = (
 
 def encoder_estimates_frame(node_id: int, pos_rev: float, vel_rev_s: float,
                             limits: Limits = DEFAULT_LIMITS) -> tuple[int, bytes]:
-    data = pack_encoder_estimates(pos_rev, vel_rev_s, limits)
+    data = GetEncoderEstimates.pack(pos_rev, vel_rev_s, limits)
     return arbitration_id(node_id, _ID_ENCODER), data
 
 
 def torques_frame(node_id: int, target_nm: float, estimate_nm: float,
                   limits: Limits = DEFAULT_LIMITS) -> tuple[int, bytes]:
-    data = pack_torques(target_nm, estimate_nm, limits)
+    data = GetTorques.pack(target_nm, estimate_nm, limits)
     return arbitration_id(node_id, _ID_TORQUES), data
 
 
@@ -484,7 +464,7 @@ def feedback_frames(node_id: int, pos_rev: float, vel_rev_s: float, target_nm: f
 
 def bus_voltage_current_frame(node_id: int, voltage_v: float, current_a: float,
                               limits: Limits = DEFAULT_LIMITS) -> tuple[int, bytes]:
-    data = pack_bus_voltage_current(voltage_v, current_a, limits)
+    data = GetBusVoltageCurrent.pack(voltage_v, current_a, limits)
     return arbitration_id(node_id, _ID_BUS), data
 
 

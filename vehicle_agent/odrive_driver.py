@@ -84,12 +84,12 @@ class ODriveDriver(MotorDriver):
             cmd, i, g, d = fast
             try:
                 if cmd == _ENCODER:
-                    _, vel = od.unpack_encoder_estimates(data, self.limits)
+                    _, vel = od.GetEncoderEstimates.unpack(data, self.limits)
                     s = self.status[i]
                     s.fb_t = t
                     s.omega = vel * _TWO_PI / g * d  # od.motor_to_wheel_velocity
                 elif cmd == _TORQUES:
-                    tgt, est = od.unpack_torques(data, self.limits)
+                    tgt, est = od.GetTorques.unpack(data, self.limits)
                     s = self.status[i]
                     s.tau_t = t
                     s.tau_meas = est * g * d  # od.motor_to_wheel_torque
