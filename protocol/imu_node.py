@@ -38,7 +38,7 @@ from __future__ import annotations
 import struct
 from dataclasses import dataclass, field
 from enum import IntFlag
-from typing import Iterable
+from typing import ClassVar, Iterable
 
 from .wire import FrameError, check_dlc, crc8, is_int, to_raw
 
@@ -131,8 +131,8 @@ def _unpack_vec(data: bytes, lsb: float) -> tuple[int, tuple[float, float, float
 
 
 @dataclass(frozen=True)
-class ImuGyro:
-    """Body rates [rad/s] (x fwd, y left, z up: z = yaw rate r, CCW positive)."""
+class _Vec3Frame:
+    """A three-axis reading frame (gyro or accel): a 4-bit counter and three 20-bit axes in LSB units."""
 
     counter: int  # low 4 bits of the sample counter
     x: float
@@ -140,48 +140,41 @@ class ImuGyro:
     z: float
     _rx: bytes | None = field(default=None, init=False, compare=False, repr=False)
 
-    ARB_ID = GYRO_ID
+    ARB_ID: ClassVar[int]
+    LSB: ClassVar[float]
+    NAME: ClassVar[str]
     DLC = 8
     _enc = None  # the encoded payload, kept by encode() (not a field: no effect on eq, repr, replace)
 
     def encode(self) -> tuple[int, bytes]:
         data = self._enc
         if data is None:
-            data = _pack_vec("gyro", self.counter, (self.x, self.y, self.z), GYRO_LSB)
+            data = _pack_vec(self.NAME, self.counter, (self.x, self.y, self.z), self.LSB)
             object.__setattr__(self, "_enc", data)
-        return GYRO_ID, data
+        return self.ARB_ID, data
 
     @classmethod
-    def from_payload(cls, data: bytes) -> "ImuGyro":
-        c, (x, y, z) = _unpack_vec(data, GYRO_LSB)
+    def from_payload(cls, data: bytes):
+        c, (x, y, z) = _unpack_vec(data, cls.LSB)
         return _received(cls(c, x, y, z), data)
 
 
 @dataclass(frozen=True)
-class ImuAccel:
+class ImuGyro(_Vec3Frame):
+    """Body rates [rad/s] (x fwd, y left, z up: z = yaw rate r, CCW positive)."""
+
+    ARB_ID = GYRO_ID
+    LSB = GYRO_LSB
+    NAME = "gyro"
+
+
+@dataclass(frozen=True)
+class ImuAccel(_Vec3Frame):
     """Specific force [m/s^2] in the body frame."""
 
-    counter: int
-    x: float
-    y: float
-    z: float
-    _rx: bytes | None = field(default=None, init=False, compare=False, repr=False)
-
     ARB_ID = ACCEL_ID
-    DLC = 8
-    _enc = None
-
-    def encode(self) -> tuple[int, bytes]:
-        data = self._enc
-        if data is None:
-            data = _pack_vec("accel", self.counter, (self.x, self.y, self.z), ACCEL_LSB)
-            object.__setattr__(self, "_enc", data)
-        return ACCEL_ID, data
-
-    @classmethod
-    def from_payload(cls, data: bytes) -> "ImuAccel":
-        c, (x, y, z) = _unpack_vec(data, ACCEL_LSB)
-        return _received(cls(c, x, y, z), data)
+    LSB = ACCEL_LSB
+    NAME = "accel"
 
 
 @dataclass(frozen=True)
