@@ -653,16 +653,23 @@ def test_sample_payloads_equal_sample_frames(c, g, a, flags, t_us, temp):
     assert _outcome(imu_node.sample_payloads, c, g, a, flags, t_us, temp) == _outcome(ref)
 
 
-def test_clamp_axes_fast_path_matches_the_general_one():
+def test_clamp_axes_saturates_like_the_sensor_and_says_so():
+    lsb = imu_node.GYRO_LSB
+    lo, hi = imu_node._RAW_MIN * lsb, imu_node._RAW_MAX * lsb  # noqa: SLF001 -- the 20-bit field's ends
     big = 11.0
-    for xyz in [(0.1, -0.2, 0.3), (big, -big, 0.0), (math.nan, 0.0, 1.0), (math.inf, -math.inf, -0.0),
-                (imu_node.GYRO_MAX, -imu_node.GYRO_MAX - 1e-5, 5.0)]:
-        fast = imu_node.clamp_axes(xyz, imu_node.GYRO_LSB)
-        general = imu_node.clamp_axes(list(xyz), imu_node.GYRO_LSB)  # a list takes the general loop
-        assert repr(fast) == repr(general)  # (repr: NaN == NaN, and -0.0 stays -0.0)
-    assert imu_node.clamp_axes((big, 0.0, 0.0), imu_node.GYRO_LSB) == ((imu_node.GYRO_MAX, 0.0, 0.0), True)
+    cases = [
+        ((0.1, -0.2, 0.3), (0.1, -0.2, 0.3), False),
+        ((big, -big, 0.0), (hi, lo, 0.0), True),
+        ((math.nan, 0.0, 1.0), (math.nan, 0.0, 1.0), True),  # NaN passes through and counts as clipped
+        ((math.inf, -math.inf, -0.0), (hi, lo, -0.0), True),  # -0.0 stays -0.0
+        ([0.5, hi, lo], (0.5, hi, lo), False),  # any iterable of three; the ends themselves are not clipped
+    ]
+    for xyz, want, clipped in cases:
+        got, sat = imu_node.clamp_axes(xyz, lsb)
+        assert repr(got) == repr(want) and sat is clipped, (xyz, got, sat)
+    assert hi == pytest.approx(imu_node.GYRO_MAX)
     with pytest.raises(ValueError):
-        imu_node.clamp_axes((1.0, 2.0), imu_node.GYRO_LSB)
+        imu_node.clamp_axes((1.0, 2.0), lsb)
 
 
 def _frame_stream(draw_ops):
