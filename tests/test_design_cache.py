@@ -86,3 +86,15 @@ def test_off_and_an_unwritable_directory_still_design(tmp_path, monkeypatch, cir
     monkeypatch.setenv(design_cache.ENV, str(blocker / "designs"))  # its parent is a file: cannot be made
     b = design_cache.design_plan(plan, p, rp, DT)
     assert a == b and len(count_designs) == 2 and not list(tmp_path.rglob("*.json"))
+
+
+def test_only_the_newest_files_are_kept(tmp_path):
+    import os
+
+    for i in range(6):
+        f = tmp_path / f"{i:064x}.json"
+        f.write_text("{}")
+        os.utime(f, (1000 + i, 1000 + i))
+    (tmp_path / "notes.txt").write_text("not a design")
+    design_cache._prune(tmp_path, keep=4)  # noqa: SLF001
+    assert sorted(f.name for f in tmp_path.iterdir()) == [f"{i:064x}.json" for i in range(2, 6)] + ["notes.txt"]

@@ -14,7 +14,8 @@ file is written to a temporary name and renamed, so concurrent processes (a swee
 read half a file.
 
 DRIFT_HIL_DESIGN_CACHE=off turns it off; =DIR puts it in DIR (default
-$XDG_CACHE_HOME/drift-hil/designs, else ~/.cache/drift-hil/designs).
+$XDG_CACHE_HOME/drift-hil/designs, else ~/.cache/drift-hil/designs). Each write keeps the newest KEEP
+files: a changed source file renames every design, so old ones would otherwise pile up.
 """
 from __future__ import annotations
 
@@ -34,6 +35,7 @@ from .params import VehicleParams
 
 ENV = "DRIFT_HIL_DESIGN_CACHE"
 FORMAT = 1  # bump when the file's layout changes
+KEEP = 256  # files kept; every code change makes new names, so the oldest go (a few KB each)
 
 
 def cache_dir() -> Optional[Path]:
@@ -96,6 +98,24 @@ def _encode(designs: tuple[Optional[robust_hold.HoldDesign], ...]) -> str:
                                                      for d in designs]}, allow_nan=False)
 
 
+def _prune(d: Path, keep: int = KEEP) -> None:
+    """Remove all but the `keep` most recently written design files (best effort: another process may
+    be pruning too)."""
+    files = list(d.glob("*.json"))
+    if len(files) <= keep:
+        return
+    def mtime(f: Path) -> float:
+        try:
+            return f.stat().st_mtime
+        except OSError:
+            return 0.0
+    for f in sorted(files, key=mtime)[:len(files) - keep]:
+        try:
+            f.unlink()
+        except OSError:
+            pass
+
+
 def design_plan(plan: ctl.Plan, p: VehicleParams, rp: robust_hold.RobustParams,
                 dt: float) -> tuple[Optional[robust_hold.HoldDesign], ...]:
     """robust_hold.design_plan, read from the cache when this exact design was made before."""
@@ -119,6 +139,7 @@ def design_plan(plan: ctl.Plan, p: VehicleParams, rp: robust_hold.RobustParams,
         finally:
             if os.path.exists(tmp):
                 os.unlink(tmp)
+        _prune(d)
     except (OSError, ValueError):  # a read-only disk, or a design JSON cannot hold (NaN): no cache
         pass
     return designs
