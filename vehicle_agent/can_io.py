@@ -160,6 +160,12 @@ class CanIO:
         self.bus_down = False
         self._link_returned = True
 
+    def _queued_before_loss(self, ts: float) -> bool:
+        """A received frame's timestamp says it was on the socket before the loss was seen. An interface
+        without timestamps (0) or with its own clock (not within a minute of time.time()) cannot tell:
+        its frames count as news, as before."""
+        return 0.0 < ts <= self._down_wall and self._down_wall - ts < 60.0
+
     def take_link_returned(self) -> bool:
         """True once after a downed link carried a frame again (then the loop re-sends the idle state)."""
         r, self._link_returned = self._link_returned, False
@@ -186,7 +192,7 @@ class CanIO:
                 break
             if msg is None:
                 break
-            if self.bus_down and not 0.0 < msg.timestamp <= self._down_wall:  # not queued before the loss
+            if self.bus_down and not self._queued_before_loss(msg.timestamp):
                 self._up()
             n += 1
             handle(msg, t)
