@@ -314,7 +314,7 @@ class RecorderConfig:
     ring_size: int = 65_536  # per subscription, Rust side
     sender: str = field(default_factory=default_sender)
     status_interval_s: float = 0.0
-    batch_s: float = 0.005  # a drain thread gathers this long after a batch's first sample (0: no wait)
+    batch_s: float = 0.02  # a drain thread gathers this long after a batch's first sample (0: no wait)
 
     @property
     def all_vehicles(self) -> bool:

@@ -1,9 +1,11 @@
 """`hil demo`: the whole stack in real time on the virtual car.
 
 One process runs the virtual car (plant + ODrive and IMU emulators) and the
-vehicle agent on a python-can `virtual` bus -- the agent still talks only CAN
+vehicle agent on an in-process CAN bus -- the agent still talks only CAN
 to the plant; the car is integrated up to the real-time clock just before
-each control period -- with the agent's Zenoh endpoint on loopback. A separate
+each control period, on the agent's thread, so the bus is the copy-free
+`lockstep` interface (hil/lockstep_bus.py) -- with the agent's Zenoh endpoint
+on loopback; the car's truth leaves on the agent's Zenoh session. A separate
 `ground-station` process records MCAP and streams to Rerun; the demo then
 commands arm and a manoeuvre over Zenoh (`ground-station cmd`), waits for it
 to finish, disarms, stops everything cleanly and prints the metrics table.
@@ -60,10 +62,10 @@ def run_demo(manoeuvre: str = "figure-eight", duration: float = 40.0, out: Optio
     run_dir = Path(out or Path("runs") / time.strftime("demo-%Y%m%d-%H%M%S"))
     run_dir.mkdir(parents=True, exist_ok=True)
     mcap_path, rrd_path = run_dir / "run.mcap", run_dir / "run.rrd"
-    ep = f"tcp/127.0.0.1:{free_port()}"  # the agent listens here
-    ep_truth = f"tcp/127.0.0.1:{free_port()}"  # the virtual car's truth publisher listens here (peers do not
-    # forward each other's data, so the ground station connects to both)
-    chan = f"virtual:demo-{os.getpid()}"
+    ep = f"tcp/127.0.0.1:{free_port()}"  # the agent listens here; the car's truth goes out on the same session
+    # one thread steps car and agent (below), so the bus needs no locks and no per-receiver deep copies
+    # (python-can's `virtual` bus: ~8 % of this process's CPU)
+    chan = f"lockstep:demo-{os.getpid()}"
     stop = threading.Event()
     clock = MonotonicClock()
     log(f"hil demo: {manoeuvre} on the virtual car; agent Zenoh endpoint {ep}; logs in {run_dir}/"
@@ -72,9 +74,10 @@ def run_demo(manoeuvre: str = "figure-eight", duration: float = 40.0, out: Optio
     # threads on a loaded host starve each other for 100 ms at a time (the agent then rightly
     # faults on stale heartbeats), while one thread keeps the car exactly on the real-time clock.
     params = params or SIM
-    plant = PlantSession(chan, vehicle, seed, imu, zenoh_listen=(ep_truth,), plant_params=plant_params or params,
-                         clock=clock)
     link = AgentLink(LinkConfig(vehicle_id=vehicle, listen=(ep,)), clock_ns=lambda: int(clock.now() * 1e9))
+    # truth on the agent's session: one Zenoh session here and one connection for the ground station
+    plant = PlantSession(chan, vehicle, seed, imu, plant_params=plant_params or params, clock=clock,
+                         zenoh_session=link.session)
     over = (("hold_s", hold_s),) if hold_s else ()
     driver = ODriveDriver(gear_ratio=params.gear_ratio, wheel_dir=params.wheel_dir, wheel_tau_max=params.tau_max)
     agent = Agent(AgentConfig(vehicle_id=vehicle, params=params, plan_overrides=over, controller=controller), CanIO(open_bus(chan), driver),
@@ -92,7 +95,7 @@ def run_demo(manoeuvre: str = "figure-eight", duration: float = 40.0, out: Optio
     agent_thread = threading.Thread(target=agent.run_realtime, args=(stop.is_set,), name="agent", daemon=True)
     agent_thread.start()
     rerun = f"save:{rrd_path}" if headless else "spawn"
-    gs = subprocess.Popen(_gs("--connect", ep, "--connect", ep_truth, "--vehicle", vehicle, "--record", str(mcap_path), "--rerun", rerun,
+    gs = subprocess.Popen(_gs("--connect", ep, "--vehicle", vehicle, "--record", str(mcap_path), "--rerun", rerun,
                               "--duration", str(duration + 15),
                               *(("--foxglove", str(foxglove)) if foxglove else ())), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                           text=True)

@@ -25,25 +25,42 @@ from protocol.timebase import to_ns
 
 
 class TruthPublisher:
-    """Publishes truth on Zenoh (loopback endpoints, scouting off)."""
+    """Publishes truth on Zenoh (loopback endpoints, scouting off), only while someone subscribes.
 
-    def __init__(self, vehicle_id: str, connect: list[str], listen: list[str]):
+    Its own session, or (session=) one it borrows and leaves open: `hil demo`
+    puts truth on the agent link's session, so the ground station needs one
+    connection (one transport, one set of receive threads) instead of two.
+    `matched` follows Zenoh's matching status: with no subscriber the caller
+    skips building and encoding the message (`hil plant` on its own)."""
+
+    def __init__(self, vehicle_id: str, connect: list[str] = (), listen: list[str] = (), session=None):
         import zenoh
 
         from protocol import zenoh_rules
 
-        zc = zenoh_rules.apply(zenoh.Config(), zenoh_rules.session_overrides(False, "peer", listen, connect))
-        self.session = zenoh.open(zc)
-        self.pub = self.session.declare_publisher(keys.hil_truth_key(vehicle_id))
+        self._own = session is None
+        if self._own:
+            zc = zenoh_rules.apply(zenoh.Config(), zenoh_rules.session_overrides(False, "peer", list(listen),
+                                                                                 list(connect)))
+            session = zenoh.open(zc)
+        self.session = session
+        self.pub = session.declare_publisher(keys.hil_truth_key(vehicle_id))
+        self.matched = bool(self.pub.matching_status.matching)
+        self._listener = self.pub.declare_matching_listener(self._on_matching)
+
+    def _on_matching(self, status) -> None:
+        self.matched = bool(status.matching)
 
     def put(self, m: msg.Message) -> None:
         self.pub.put(m.encode())
 
     def close(self) -> None:
         try:
+            self._listener.undeclare()
             self.pub.undeclare()
         finally:
-            self.session.close()
+            if self._own:
+                self.session.close()
 
 
 class RealtimeCar:
@@ -82,7 +99,8 @@ class PlantSession:
 
     def __init__(self, channel: str, vehicle_id: str = "car0", seed: int = 0, imu: str = "default",
                  time_scale: float = 1.0, out: Optional[str] = None, zenoh_connect: tuple = (),
-                 zenoh_listen: tuple = (), plant_params=None, clock: Optional[MonotonicClock] = None):
+                 zenoh_listen: tuple = (), plant_params=None, clock: Optional[MonotonicClock] = None,
+                 zenoh_session=None):
         from vehicle_agent.can_io import open_bus
 
         from .imu_emu import ImuEmuConfig
@@ -93,17 +111,19 @@ class PlantSession:
                          t0=self.clock.now())
         self.log = RunLog(out, vehicle_id, metadata={"runner": "hil plant (real time)", "channel": channel,
                                                      **car_metadata(SIM, plant_params)}) if out else None
-        self.pub = TruthPublisher(vehicle_id, list(zenoh_connect), list(zenoh_listen)) \
-            if (zenoh_connect or zenoh_listen) else None
+        self.pub = TruthPublisher(vehicle_id, list(zenoh_connect), list(zenoh_listen), session=zenoh_session) \
+            if (zenoh_connect or zenoh_listen or zenoh_session is not None) else None
         self._seq = 0
         self.rt = RealtimeCar(car, self.clock, on_truth=self._on_truth)
 
     def _on_truth(self, t_ns, x, tau_cmd):
         if self.log:
             self.log.truth(t_ns, x, tau_cmd)
-        if self.pub:
-            self.pub.put(msg.HilTruth(t_ns=t_ns, seq=self._seq, X=x[0], Y=x[1], psi=x[2], u=x[3], v=x[4], r=x[5],
-                                      beta=math.atan2(x[4], x[3]), tau=x[6:10], tau_cmd=tau_cmd))
+        pub = self.pub
+        if pub is not None:
+            if pub.matched:  # seq counts every truth sample, sent or not: a subscriber's gaps are real gaps
+                pub.put(msg.HilTruth(t_ns=t_ns, seq=self._seq, X=x[0], Y=x[1], psi=x[2], u=x[3], v=x[4], r=x[5],
+                                     beta=math.atan2(x[4], x[3]), tau=x[6:10], tau_cmd=tau_cmd))
             self._seq += 1
 
     def close(self) -> None:

@@ -199,8 +199,8 @@ def _stream_of(msg: Any) -> str:
 
 
 def encode_with_seq(msg: m.Message, seq: int) -> bytes:
-    """msg's wire bytes with seq replaced (field order kept, msg itself untouched)."""
-    return msgspec.structs.replace(msg, seq=seq).encode()
+    """msg's wire bytes with seq replaced (field order kept, msg itself untouched; no copy when it already has it)."""
+    return (msg if msg.seq == seq else msgspec.structs.replace(msg, seq=seq)).encode()
 
 
 # --- Zenoh config -----------------------------------------------------------
@@ -456,8 +456,14 @@ class AgentLink:
                     break
 
     def _drain(self) -> int:
-        """Send everything buffered, replies first; returns how many items were handled."""
+        """Send everything buffered, replies first; returns how many items were handled.
+
+        A batch is encoded first and then put back to back: Zenoh's writer
+        gathers puts that arrive while it is busy into one frame, so a tight
+        burst leaves in fewer network writes (fewer wake-ups here and at every
+        receiver) than puts spread out between encodes."""
         n = 0
+        ready: list[tuple[str, bytes]] = []
         for dq in (self._ctl, self._buf):
             k = len(dq)
             items = []
@@ -467,35 +473,47 @@ class AgentLink:
             except IndexError:  # publish() dropped the oldest meanwhile
                 pass
             for item in items:
-                self._handle(item)
+                if isinstance(item, QueryAnswer):  # after the cmd_reply telemetry staged before it, as before
+                    for stream, payload in ready:
+                        self._send(stream, payload)
+                    ready.clear()
+                    self._answer(item)
+                else:
+                    payload = self._encode(item)
+                    if payload is not None:
+                        ready.append((item.stream, payload))
             n += len(items)
+        for stream, payload in ready:
+            self._send(stream, payload)
         if n:
             self.batches += 1
         return n
 
-    def _handle(self, item: "Union[Outgoing, QueryAnswer]") -> None:
-        if isinstance(item, QueryAnswer):
-            q, key = item.query, item.key
+    def _answer(self, item: QueryAnswer) -> None:
+        q, key = item.query, item.key
+        try:
+            q.reply(key, item.reply.encode())
+        except Exception as e:
+            self.reply_errors += 1
+            self.last_error = f"reply on {key}: {e}"
+        finally:
             try:
-                q.reply(key, item.reply.encode())
-            except Exception as e:
-                self.reply_errors += 1
-                self.last_error = f"reply on {key}: {e}"
-            finally:
-                try:
-                    q.drop()
-                except Exception:
-                    pass
-            return
+                q.drop()
+            except Exception:
+                pass
+
+    def _encode(self, item: Outgoing) -> Optional[bytes]:
         stream, msg, seq = item
         try:
-            payload = encode_with_seq(msg, seq)
+            return encode_with_seq(msg, seq)
         except m.MessageError as e:
             self.encode_errors += 1
             if self.encode_errors <= 5:
                 log.warning("telemetry %s not published: %s", stream, e.reason)
             self.last_error = e.reason
-            return
+            return None
+
+    def _send(self, stream: str, payload: bytes) -> None:
         try:
             self._put(stream, payload)
             self.published[stream] += 1
