@@ -5,7 +5,7 @@ vehicle agent on an in-process CAN bus -- the agent still talks only CAN
 to the plant; the car is integrated up to the real-time clock just before
 each control period, on the agent's thread, so the bus is the copy-free
 `lockstep` interface (hil/lockstep_bus.py) -- with the agent's Zenoh endpoint
-on loopback; the car's truth leaves on the agent's Zenoh session. A separate
+on loopback; the car's truth leaves in the agent link's batches. A separate
 `ground-station` process records MCAP and streams to Rerun; the demo then
 commands arm and a manoeuvre over Zenoh (`ground-station cmd`), waits for it
 to finish, disarms, stops everything cleanly and prints the metrics table.
@@ -21,6 +21,9 @@ import threading
 import time
 from pathlib import Path
 from typing import Optional
+
+
+DEMO_BATCH_S = 0.02  # the agent link's min_batch_interval_s in the demo
 
 
 def free_port() -> int:
@@ -49,6 +52,7 @@ def run_demo(manoeuvre: str = "figure-eight", duration: float = 40.0, out: Optio
              headless: bool = True, seed: int = 0, imu: str = "default", vehicle: str = "car0",
              log=print, hold_s: Optional[float] = None, params=None, plant_params=None,
              controller: str = "robust", foxglove: Optional[int] = None) -> dict:
+    from protocol import keys
     from vehicle_agent.can_io import CanIO, open_bus
     from vehicle_agent.clock import MonotonicClock
     from vehicle_agent.loop import Agent, AgentConfig
@@ -74,10 +78,14 @@ def run_demo(manoeuvre: str = "figure-eight", duration: float = 40.0, out: Optio
     # threads on a loaded host starve each other for 100 ms at a time (the agent then rightly
     # faults on stale heartbeats), while one thread keeps the car exactly on the real-time clock.
     params = params or SIM
-    link = AgentLink(LinkConfig(vehicle_id=vehicle, listen=(ep,)), clock_ns=lambda: int(clock.now() * 1e9))
-    # truth on the agent's session: one Zenoh session here and one connection for the ground station
+    # telemetry leaves in 20 ms batches (4 periods): every network write costs both ends ~0.1 ms of Zenoh's
+    # threads whatever it carries, and the ground station gathers 20 ms per batch anyway (RecorderConfig.batch_s)
+    link = AgentLink(LinkConfig(vehicle_id=vehicle, listen=(ep,), min_batch_interval_s=DEMO_BATCH_S),
+                     clock_ns=lambda: int(clock.now() * 1e9))
+    # truth leaves in the agent link's batches: one Zenoh session here, one connection for the ground station
+    # and one network write per period for both (Zenoh's receive side costs per write, not per message)
     plant = PlantSession(chan, vehicle, seed, imu, plant_params=plant_params or params, clock=clock,
-                         zenoh_session=link.session)
+                         truth_pub=link.forwarder(keys.hil_truth_key(vehicle)))
     over = (("hold_s", hold_s),) if hold_s else ()
     driver = ODriveDriver(gear_ratio=params.gear_ratio, wheel_dir=params.wheel_dir, wheel_tau_max=params.tau_max)
     agent = Agent(AgentConfig(vehicle_id=vehicle, params=params, plan_overrides=over, controller=controller), CanIO(open_bus(chan), driver),

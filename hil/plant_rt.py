@@ -27,24 +27,19 @@ from protocol.timebase import to_ns
 class TruthPublisher:
     """Publishes truth on Zenoh (loopback endpoints, scouting off), only while someone subscribes.
 
-    Its own session, or (session=) one it borrows and leaves open: `hil demo`
-    puts truth on the agent link's session, so the ground station needs one
-    connection (one transport, one set of receive threads) instead of two.
     `matched` follows Zenoh's matching status: with no subscriber the caller
-    skips building and encoding the message (`hil plant` on its own)."""
+    skips building and encoding the message (`hil plant` with nobody
+    recording). `hil demo` uses the agent link's Forwarder instead (same
+    interface: matched, put, close), so truth leaves in the agent's batches."""
 
-    def __init__(self, vehicle_id: str, connect: list[str] = (), listen: list[str] = (), session=None):
+    def __init__(self, vehicle_id: str, connect: list[str], listen: list[str]):
         import zenoh
 
         from protocol import zenoh_rules
 
-        self._own = session is None
-        if self._own:
-            zc = zenoh_rules.apply(zenoh.Config(), zenoh_rules.session_overrides(False, "peer", list(listen),
-                                                                                 list(connect)))
-            session = zenoh.open(zc)
-        self.session = session
-        self.pub = session.declare_publisher(keys.hil_truth_key(vehicle_id))
+        zc = zenoh_rules.apply(zenoh.Config(), zenoh_rules.session_overrides(False, "peer", listen, connect))
+        self.session = zenoh.open(zc)
+        self.pub = self.session.declare_publisher(keys.hil_truth_key(vehicle_id))
         self.matched = bool(self.pub.matching_status.matching)
         self._listener = self.pub.declare_matching_listener(self._on_matching)
 
@@ -59,8 +54,7 @@ class TruthPublisher:
             self._listener.undeclare()
             self.pub.undeclare()
         finally:
-            if self._own:
-                self.session.close()
+            self.session.close()
 
 
 class RealtimeCar:
@@ -100,7 +94,7 @@ class PlantSession:
     def __init__(self, channel: str, vehicle_id: str = "car0", seed: int = 0, imu: str = "default",
                  time_scale: float = 1.0, out: Optional[str] = None, zenoh_connect: tuple = (),
                  zenoh_listen: tuple = (), plant_params=None, clock: Optional[MonotonicClock] = None,
-                 zenoh_session=None):
+                 truth_pub=None):
         from vehicle_agent.can_io import open_bus
 
         from .imu_emu import ImuEmuConfig
@@ -111,8 +105,10 @@ class PlantSession:
                          t0=self.clock.now())
         self.log = RunLog(out, vehicle_id, metadata={"runner": "hil plant (real time)", "channel": channel,
                                                      **car_metadata(SIM, plant_params)}) if out else None
-        self.pub = TruthPublisher(vehicle_id, list(zenoh_connect), list(zenoh_listen), session=zenoh_session) \
-            if (zenoh_connect or zenoh_listen or zenoh_session is not None) else None
+        # truth_pub: an AgentLink.forwarder (hil demo), else our own session when given endpoints
+        self.pub = truth_pub if truth_pub is not None else (
+            TruthPublisher(vehicle_id, list(zenoh_connect), list(zenoh_listen)) if (zenoh_connect or zenoh_listen)
+            else None)
         self._seq = 0
         self.rt = RealtimeCar(car, self.clock, on_truth=self._on_truth)
 

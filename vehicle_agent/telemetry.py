@@ -225,11 +225,11 @@ def zenoh_config(cfg: LinkConfig):
 # --- the Zenoh link ---------------------------------------------------------
 
 class Outgoing(NamedTuple):
-    """A telemetry message on its way out, with the seq the link stamped."""
+    """A telemetry message on its way out, with the seq the link stamped (None: a Forwarder's, stream is its key)."""
 
     stream: str
     msg: m.Message
-    seq: int
+    seq: Optional[int]
 
 
 class QueryAnswer(NamedTuple):
@@ -267,6 +267,8 @@ class AgentLink:
         self._wake = threading.Event()  # set by publish()/replies, cleared by the publisher thread before a batch
         self.published: dict[str, int] = {s: 0 for s in keys.TELEMETRY_STREAMS}
         self.dropped: dict[str, int] = {s: 0 for s in keys.TELEMETRY_STREAMS}
+        self.forwarded: dict[str, int] = {}  # per key of a Forwarder: sent, and dropped here (buffer full / closed)
+        self.forward_dropped: dict[str, int] = {}
         self.send_errors = 0
         self.encode_errors = 0
         self.reply_errors = 0
@@ -319,7 +321,7 @@ class AgentLink:
             except IndexError:
                 pass
             else:
-                self.dropped[old.stream] += 1
+                (self.dropped if old.seq is not None else self.forward_dropped)[old.stream] += 1
                 depth -= 1
         buf.append(Outgoing(stream, msg, seq))
         if depth >= self.queue_high_water:
@@ -327,12 +329,43 @@ class AgentLink:
         if not self._wake.is_set():
             self._wake.set()
 
+    def forwarder(self, key: str) -> "Forwarder":
+        """A publisher on key for another producer in this process (`hil demo`'s virtual car: its truth).
+
+        Its messages leave in the link's batches, so a period's telemetry and
+        truth are one network write (Zenoh's receive side costs per write, not
+        per message: half the ground station's receive wake-ups). Forwarded
+        messages keep their own seq, are never decimated, and do not wake the
+        publisher thread: they leave with the loop's next burst (every period),
+        or within 50 ms. Call put() from the loop's thread, like publish()."""
+        pub = self._session.declare_publisher(key)
+        self._decl.append(pub)
+        self._pubs[key] = pub
+        self.forwarded.setdefault(key, 0)
+        self.forward_dropped.setdefault(key, 0)
+        return Forwarder(self, key, pub)
+
+    def _forward(self, key: str, msg: m.Message) -> None:
+        buf = self._buf
+        if self._closed:
+            self.forward_dropped[key] += 1
+            return
+        if len(buf) >= self._cap:
+            try:
+                old = buf.popleft()
+            except IndexError:
+                pass
+            else:
+                (self.dropped if old.seq is not None else self.forward_dropped)[old.stream] += 1
+        buf.append(Outgoing(key, msg, None))
+
     def poll_commands(self) -> list[PendingCommand]:
         """Commands and heartbeats received since the last call (answer each command with reply())."""
         return self.desk.poll()
 
     def stats(self) -> dict:
         return _link_stats(self, send_errors=self.send_errors, encode_errors=self.encode_errors,
+                           forwarded=dict(self.forwarded), forward_dropped=dict(self.forward_dropped),
                            reply_errors=self.reply_errors, replies_dropped=self.replies_dropped,
                            queue_depth=len(self._buf) + len(self._ctl), queue_high_water=self.queue_high_water,
                            queue_size=self._cap, batches=self.batches, last_error=self.last_error)
@@ -505,7 +538,7 @@ class AgentLink:
     def _encode(self, item: Outgoing) -> Optional[bytes]:
         stream, msg, seq = item
         try:
-            return encode_with_seq(msg, seq)
+            return msg.encode() if seq is None else encode_with_seq(msg, seq)
         except m.MessageError as e:
             self.encode_errors += 1
             if self.encode_errors <= 5:
@@ -516,14 +549,41 @@ class AgentLink:
     def _send(self, stream: str, payload: bytes) -> None:
         try:
             self._put(stream, payload)
-            self.published[stream] += 1
+            (self.published if stream in self.published else self.forwarded)[stream] += 1
         except Exception as e:
             self.send_errors += 1
             self.last_error = f"put {stream}: {e}"
 
     def _put(self, stream: str, payload: bytes) -> None:
-        """The one place telemetry meets Zenoh (tests replace it to stall the publisher thread)."""
+        """The one place telemetry meets Zenoh (tests replace it to stall the publisher thread).
+
+        stream is a telemetry stream name or a Forwarder's key (both are keys of _pubs)."""
         self._pubs[stream].put(payload)
+
+
+class Forwarder:
+    """AgentLink.forwarder(key): put(msg) sends msg on key in the link's next batch; `matched` says whether
+    anyone subscribes (Zenoh's matching status), so a producer can skip building messages nobody reads."""
+
+    def __init__(self, link: AgentLink, key: str, pub: Any):
+        self.key = key
+        self._link = link
+        self._pub = pub
+        self.matched = bool(pub.matching_status.matching)
+        self._listener = pub.declare_matching_listener(self._on_matching)
+
+    def _on_matching(self, status: Any) -> None:
+        self.matched = bool(status.matching)
+
+    def put(self, msg: m.Message) -> None:
+        self._link._forward(self.key, msg)
+
+    def close(self) -> None:
+        """Stop listening for matches; the publisher itself goes with the link."""
+        try:
+            self._listener.undeclare()
+        except Exception:
+            pass
 
 
 # --- the lockstep link -------------------------------------------------------
@@ -626,5 +686,5 @@ class LocalLink:
         self.close()
 
 
-__all__ = ["LinkConfig", "LinkError", "PendingCommand", "CommandDesk", "AgentLink", "LocalLink",
+__all__ = ["LinkConfig", "LinkError", "PendingCommand", "CommandDesk", "AgentLink", "Forwarder", "LocalLink",
            "COMMAND_VERBS", "TIMEOUT_REASON", "zenoh_config", "encode_with_seq"]
