@@ -99,6 +99,10 @@ def run_once(a, out_dir: str) -> dict:
     if a.load:
         burn_cpu = sum(max(c for _, c, _ in s) for s in samples.values() if s[0][2] == "load")
     res["whole_run_cpu_per_s"] = (total_cpu - burn_cpu) / wall if not a.load else None
+    by_kind: dict[str, float] = {}  # CPU-s per kind over the whole run, from the last 0.25 s sample of each pid
+    for s in samples.values():
+        by_kind[s[0][2]] = by_kind.get(s[0][2], 0.0) + s[-1][1]
+    res["whole_run_cpu_s_by_kind"] = by_kind
     res["table_ok"] = None
     res["output_tail"] = out.strip().splitlines()[-14:]
     try:
@@ -136,6 +140,8 @@ def main() -> None:
               + f" CPU-s/s; window {r.get('window_s', 0):.1f} s: total {r.get('window_total', float('nan')):.3f}, "
               + ", ".join(f"{k} {v:.3f}" for k, v in sorted(per.items()))
               + f"; paper's table {'met' if r['table_ok'] else 'MISSED ' + str(r['misses'])}"
+              + "; whole-run CPU-s by process (sampled): "
+              + ", ".join(f"{k} {v:.2f}" for k, v in sorted(r["whole_run_cpu_s_by_kind"].items()))
               + f"; load avg {r['load_avg_start']:.2f} -> {r['load_avg_end']:.2f}")
         if a.json:
             print(json.dumps(r))

@@ -54,14 +54,22 @@ from scipy.linalg import eigh
 
 from ..jit import HAVE_NUMBA
 from ..params import SIM, VehicleParams
-from . import ukf_filterpy
 from .linalg import chol_lower
 from .ukf_kernel_filter import _KernelFilter
 from . import ukf_layout
 from .ukf_layout import DIM_Z, IBG, IBX, IBY, IDR, IDU, IK, IR, IU, IV, MEAS_NAMES
 
-# importable from here, as before the split (tests and bench import them from ukf)
-_BatchedUKF, _VectorMerwePoints = ukf_filterpy._BatchedUKF, ukf_filterpy._VectorMerwePoints
+
+
+def __getattr__(name: str):
+    """_BatchedUKF and _VectorMerwePoints stay importable from here, as before the split (tests and bench
+    import them from ukf); the filterpy backend itself is imported only when used: filterpy pulls in
+    scipy.stats, ~0.7 s of every agent process's start-up (the car, hil demo / sim / run, sweep workers)."""
+    if name in ("_BatchedUKF", "_VectorMerwePoints"):
+        from . import ukf_filterpy
+
+        return getattr(ukf_filterpy, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 STATE_NAMES = ukf_layout.STATE_NAMES
 
 FLAGS = (
@@ -316,6 +324,8 @@ class SideslipUKF:
         if backend == "kernel":
             self.kf = _KernelFilter(self.n, t, self.pm, params, self._sqrt)
         else:
+            from . import ukf_filterpy
+
             model = ukf_filterpy.SigmaModel(self.pm, params, t, self.grip)
             self.kf = ukf_filterpy.make_filter(self.n, dt, t, model, self._sqrt, batched)
         self._spread = math.sqrt(self.n + t.alpha ** 2 * (self.n + t.kappa) - self.n)
