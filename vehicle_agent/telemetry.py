@@ -37,6 +37,9 @@ Why the shape:
   start no sooner than that after the previous one (fewer wake-ups for a
   loop that publishes faster than nominal, at a latency price under load),
   off by default. bench/bench_loop_jitter.py measures the cost.
+- ``AgentLink.forwarder(key)`` lets another producer in the same process
+  (``hil demo``'s virtual car: HIL truth) send in the link's batches: a
+  Zenoh link costs per network write, not per message, at both ends.
 - A command query is never held inside a Zenoh callback. The callback
   validates the payload and either rejects it at once (garbage, unknown
   verb, verb that does not match the key: a rejection reply, a counter,
