@@ -48,12 +48,17 @@ def kind(cmdline: list[str]) -> str:
     return "demo"
 
 
-def run_once(a, out_dir: str) -> dict:
+def demo_cmd(a, out_dir: str) -> tuple[list[str], dict]:
+    """The demo's command line and environment (--tree: that checkout first on PYTHONPATH)."""
     env = dict(os.environ)
     if a.tree:
         env["PYTHONPATH"] = str(Path(a.tree).resolve())
-    cmd = [sys.executable, "-m", "hil.cli", "demo", "--headless", "--manoeuvre", a.manoeuvre, "--hold", str(a.hold),
-           "--out", out_dir]
+    return [sys.executable, "-m", "hil.cli", "demo", "--headless", "--manoeuvre", a.manoeuvre, "--hold", str(a.hold),
+            "--out", out_dir], env
+
+
+def run_once(a, out_dir: str) -> dict:
+    cmd, env = demo_cmd(a, out_dir)
     burners = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(a.load)]
     load0 = os.getloadavg()[0]
     ru0 = resource.getrusage(resource.RUSAGE_CHILDREN)

@@ -32,7 +32,7 @@ from pathlib import Path
 
 import psutil
 
-REPO = Path(__file__).resolve().parents[1]
+from bench_demo_cpu import REPO, demo_cmd
 TICK = os.sysconf("SC_CLK_TCK")
 
 
@@ -73,11 +73,7 @@ def label(name: str) -> str:
 
 
 def run_once(a, out_dir: str) -> dict:
-    env = dict(os.environ)
-    if a.tree:
-        env["PYTHONPATH"] = str(Path(a.tree).resolve())
-    cmd = [sys.executable, "-m", "hil.cli", "demo", "--headless", "--manoeuvre", a.manoeuvre, "--hold", str(a.hold),
-           "--out", out_dir]
+    cmd, env = demo_cmd(a, out_dir)
     load0 = os.getloadavg()[0]
     p = psutil.Popen(cmd, cwd=a.tree or REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     res: dict = {"load_avg_start": load0}

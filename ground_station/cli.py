@@ -13,7 +13,6 @@ from protocol import argtypes as at
 from protocol.cli import OneLineParser, add_debug_flag, guarded
 
 from . import commands as gc
-from .metrics import DEFAULT_WINDOW_S
 from .zconf import ConfigError, ConnectError, open_session
 
 EXIT_OK = 0
@@ -125,7 +124,8 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("log", metavar="LOG.mcap", help="an MCAP file written by ground-station or hil")
     rp.add_argument("--json", action="store_true", help="print the metrics as JSON")
     rp.add_argument("--window", metavar="S", type=at.nonneg_float, default=None,
-                    help=f"seconds excluded after each hold starts (default {DEFAULT_WINDOW_S})")
+                    help="seconds excluded after each hold starts (default: ground_station.metrics.DEFAULT_WINDOW_S, "
+                         "1 s)")  # not imported here: numpy is ~0.15 s of every `ground-station cmd`'s start
     rp.add_argument("--plot", metavar="PNG", type=at.output_file, default=None, help="also write the paper-style plot")
     rp.add_argument("--vehicle", type=_vehicle(False), default=argparse.SUPPRESS,
                     help="vehicle to report (default: the only one in the log)")

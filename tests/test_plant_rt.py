@@ -1,12 +1,11 @@
 """hil.plant_rt's truth publisher: only while someone subscribes; in hil demo, through the agent link."""
-import json
 import socket
 import time
 
 import zenoh
 
 from hil.plant_rt import PlantSession
-from protocol import keys
+from protocol import keys, zenoh_rules
 from protocol import messages as m
 
 
@@ -17,13 +16,7 @@ def free_port() -> int:
 
 
 def _session(listen=(), connect=()) -> zenoh.Session:
-    c = zenoh.Config()
-    c.insert_json5("mode", '"peer"')
-    c.insert_json5("listen/endpoints", json.dumps(list(listen)))
-    c.insert_json5("connect/endpoints", json.dumps(list(connect)))
-    c.insert_json5("scouting/multicast/enabled", "false")
-    c.insert_json5("scouting/gossip/enabled", "false")
-    return zenoh.open(c)
+    return zenoh.open(zenoh_rules.apply(zenoh.Config(), zenoh_rules.session_overrides(False, "peer", listen, connect)))
 
 
 def wait_until(cond, timeout_s: float) -> bool:
