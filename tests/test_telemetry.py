@@ -262,6 +262,30 @@ def _get(gs: zenoh.Session, key: str, payload: bytes, timeout: float = 3.0) -> l
             if r.ok is not None]
 
 
+def test_timed_batches_send_everything_in_one_batch_per_interval():
+    """min_batch_interval_s > 0: publish() never wakes the publisher thread; it sends what gathered once per
+    interval (a late wake-up only makes fewer, larger batches), nothing lost, seq contiguous."""
+    port = free_port()
+    link = AgentLink(LinkConfig(vehicle_id="car0", listen=(f"tcp/127.0.0.1:{port}",), min_batch_interval_s=0.02))
+    gs = _client(port)
+    try:
+        got: list[bytes] = []
+        gs.declare_subscriber(keys.telemetry_key("car0", "state"), lambda s: got.append(s.payload.to_bytes()))
+        assert heard_by_agent(link, "state")
+        b0 = link.batches
+        t0 = time.monotonic()
+        for _ in range(100):  # 100 messages over >= 100 ms
+            link.publish(EX["drift.State"])
+            time.sleep(0.001)
+        elapsed = time.monotonic() - t0
+        assert wait_until(lambda: len(got) == 100, 5)
+        assert [m.State.decode(p).seq for p in got] == list(range(100))
+        assert 1 <= link.batches - b0 <= elapsed / 0.02 + 3  # one per 20 ms (+ the first and the tail)
+    finally:
+        gs.close()
+        link.close()
+
+
 def test_agent_link_publishes_with_stamped_seq_and_declares_liveliness(connected):
     link, gs = connected
     got: list[tuple[str, bytes]] = []

@@ -33,10 +33,13 @@ Why the shape:
   wake-ups, GIL hand-offs (each Zenoh put releases and re-takes the GIL) and
   cache evictions while the loop computes. At the nominal rate that work
   happens while the loop sleeps and a period's messages leave right after
-  the loop publishes them. ``min_batch_interval_s`` > 0 also makes a batch
-  start no sooner than that after the previous one (fewer wake-ups for a
-  loop that publishes faster than nominal, at a latency price under load),
-  off by default. bench/bench_loop_jitter.py measures the cost.
+  the loop publishes them. ``min_batch_interval_s`` > 0 instead sends on
+  the thread's own clock, one batch per interval: ``publish`` then never
+  wakes the thread (no Event hand-off inside the loop's period, ~10 % of the
+  demo's agent thread with a wake per batch), messages wait up to that long,
+  and a Zenoh link carries a quarter of the network writes at 20 ms (each
+  costs both ends ~0.1 ms of Zenoh's threads); command replies still wake it
+  at once. Off by default. bench/bench_loop_jitter.py measures the cost.
 - ``AgentLink.forwarder(key)`` lets another producer in the same process
   (``hil demo``'s virtual car: HIL truth) send in the link's batches: a
   Zenoh link costs per network write, not per message, at both ends.
@@ -113,8 +116,8 @@ class LinkConfig:
     config_file: Optional[str] = None
     decimation: dict[str, int] = field(default_factory=dict)
     queue_size: int = 4096
-    # > 0: a batch starts no sooner than this after the previous one (fewer wake-ups for a loop publishing
-    # faster than nominal, at the price of latency under load: every extra sleep can wake late); 0: every burst
+    # > 0: one batch per this interval on the publisher thread's own clock (publish never wakes it; telemetry
+    # waits up to this long; replies wake it at once); 0: every burst the loop publishes leaves at once
     min_batch_interval_s: float = 0.0
     reply_timeout_s: float = 0.5
     inbox_size: int = 256  # commands + heartbeats waiting for the loop
@@ -268,6 +271,7 @@ class AgentLink:
         self._cap = cfg.queue_size
         self._closed = False
         self._wake = threading.Event()  # set by publish()/replies, cleared by the publisher thread before a batch
+        self._timed = cfg.min_batch_interval_s > 0  # batches on the thread's clock: publish() does not set _wake
         self.published: dict[str, int] = {s: 0 for s in keys.TELEMETRY_STREAMS}
         self.dropped: dict[str, int] = {s: 0 for s in keys.TELEMETRY_STREAMS}
         self.forwarded: dict[str, int] = {}  # per key of a Forwarder: sent, and dropped here (buffer full / closed)
@@ -329,7 +333,7 @@ class AgentLink:
         buf.append(Outgoing(stream, msg, seq))
         if depth >= self.queue_high_water:
             self.queue_high_water = depth + 1
-        if not self._wake.is_set():
+        if not self._timed and not self._wake.is_set():
             self._wake.set()
 
     def forwarder(self, key: str) -> "Forwarder":
@@ -471,19 +475,24 @@ class AgentLink:
         last_batch = -1e9
         stopping_deadline = None
         while True:
-            if not buf and not ctl and not self._closed:
-                self._wake.wait(timeout=0.05)  # the timeout keeps desk.expire() going while idle
-            # cleared before the drain: a publish() after this point sets it again, so none is missed
-            self._wake.clear()
-            if buf or ctl:
-                # rung sooner than `gap` after the last batch began (a loop publishing faster than the nominal
-                # rate): let the rest gather. Measured from the batch start, not slept after each batch, so a
-                # late batch never makes the next period's messages wait.
-                wait = last_batch + gap - time.monotonic()
-                if wait > 0 and not self._closed:
-                    time.sleep(wait)
-                last_batch = time.monotonic()
-                self._drain()
+            if gap > 0:
+                # one batch per gap, measured from the batch start (a late batch never delays the next); only
+                # replies (and close) ring, so the loop's publish() never hands this thread a wake-up
+                if not ctl and not self._closed:
+                    self._wake.wait(timeout=max(0.0, last_batch + gap - time.monotonic()))
+                self._wake.clear()
+                if buf or ctl:
+                    last_batch = time.monotonic()
+                    self._drain()
+                elif not self._closed:
+                    last_batch = time.monotonic()  # nothing yet: look again one gap later
+            else:
+                if not buf and not ctl and not self._closed:
+                    self._wake.wait(timeout=0.05)  # the timeout keeps desk.expire() going while idle
+                # cleared before the drain: a publish() after this point sets it again, so none is missed
+                self._wake.clear()
+                if buf or ctl:
+                    self._drain()
             self.desk.expire()
             if self._closed:
                 if stopping_deadline is None:
