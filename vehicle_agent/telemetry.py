@@ -33,10 +33,16 @@ Why the shape:
   wake-ups, GIL hand-offs (each Zenoh put releases and re-takes the GIL) and
   cache evictions while the loop computes. At the nominal rate that work
   happens while the loop sleeps and a period's messages leave right after
-  the loop publishes them. ``min_batch_interval_s`` > 0 also makes a batch
-  start no sooner than that after the previous one (fewer wake-ups for a
-  loop that publishes faster than nominal, at a latency price under load),
-  off by default. bench/bench_loop_jitter.py measures the cost.
+  the loop publishes them. ``min_batch_interval_s`` > 0 instead sends on
+  the thread's own clock, one batch per interval: ``publish`` then never
+  wakes the thread (no Event hand-off inside the loop's period, ~10 % of the
+  demo's agent thread with a wake per batch), messages wait up to that long,
+  and a Zenoh link carries a quarter of the network writes at 20 ms (each
+  costs both ends ~0.1 ms of Zenoh's threads); command replies still wake it
+  at once. Off by default. bench/bench_loop_jitter.py measures the cost.
+- ``AgentLink.forwarder(key)`` lets another producer in the same process
+  (``hil demo``'s virtual car: HIL truth) send in the link's batches: a
+  Zenoh link costs per network write, not per message, at both ends.
 - A command query is never held inside a Zenoh callback. The callback
   validates the payload and either rejects it at once (garbage, unknown
   verb, verb that does not match the key: a rejection reply, a counter,
@@ -110,8 +116,8 @@ class LinkConfig:
     config_file: Optional[str] = None
     decimation: dict[str, int] = field(default_factory=dict)
     queue_size: int = 4096
-    # > 0: a batch starts no sooner than this after the previous one (fewer wake-ups for a loop publishing
-    # faster than nominal, at the price of latency under load: every extra sleep can wake late); 0: every burst
+    # > 0: one batch per this interval on the publisher thread's own clock (publish never wakes it; telemetry
+    # waits up to this long; replies wake it at once); 0: every burst the loop publishes leaves at once
     min_batch_interval_s: float = 0.0
     reply_timeout_s: float = 0.5
     inbox_size: int = 256  # commands + heartbeats waiting for the loop
@@ -199,8 +205,8 @@ def _stream_of(msg: Any) -> str:
 
 
 def encode_with_seq(msg: m.Message, seq: int) -> bytes:
-    """msg's wire bytes with seq replaced (field order kept, msg itself untouched)."""
-    return msgspec.structs.replace(msg, seq=seq).encode()
+    """msg's wire bytes with seq replaced (field order kept, msg itself untouched; no copy when it already has it)."""
+    return (msg if msg.seq == seq else msgspec.structs.replace(msg, seq=seq)).encode()
 
 
 # --- Zenoh config -----------------------------------------------------------
@@ -225,11 +231,11 @@ def zenoh_config(cfg: LinkConfig):
 # --- the Zenoh link ---------------------------------------------------------
 
 class Outgoing(NamedTuple):
-    """A telemetry message on its way out, with the seq the link stamped."""
+    """A telemetry message on its way out, with the seq the link stamped (None: a Forwarder's, stream is its key)."""
 
     stream: str
     msg: m.Message
-    seq: int
+    seq: Optional[int]
 
 
 class QueryAnswer(NamedTuple):
@@ -265,8 +271,11 @@ class AgentLink:
         self._cap = cfg.queue_size
         self._closed = False
         self._wake = threading.Event()  # set by publish()/replies, cleared by the publisher thread before a batch
+        self._timed = cfg.min_batch_interval_s > 0  # batches on the thread's clock: publish() does not set _wake
         self.published: dict[str, int] = {s: 0 for s in keys.TELEMETRY_STREAMS}
         self.dropped: dict[str, int] = {s: 0 for s in keys.TELEMETRY_STREAMS}
+        self.forwarded: dict[str, int] = {}  # per key of a Forwarder: sent, and dropped here (buffer full / closed)
+        self.forward_dropped: dict[str, int] = {}
         self.send_errors = 0
         self.encode_errors = 0
         self.reply_errors = 0
@@ -319,13 +328,43 @@ class AgentLink:
             except IndexError:
                 pass
             else:
-                self.dropped[old.stream] += 1
+                (self.dropped if old.seq is not None else self.forward_dropped)[old.stream] += 1
                 depth -= 1
         buf.append(Outgoing(stream, msg, seq))
         if depth >= self.queue_high_water:
             self.queue_high_water = depth + 1
-        if not self._wake.is_set():
+        if not self._timed and not self._wake.is_set():
             self._wake.set()
+
+    def forwarder(self, key: str) -> "Forwarder":
+        """A publisher on key for another producer in this process (`hil demo`'s virtual car: its truth).
+
+        Its messages leave in the link's batches, so a period's telemetry and
+        truth are one network write (Zenoh's receive side costs per write, not
+        per message: half the ground station's receive wake-ups). Forwarded
+        messages keep their own seq, are never decimated, and do not wake the
+        publisher thread: they leave with the loop's next burst (every period),
+        or within 50 ms. Call put() from the loop's thread, like publish()."""
+        pub = self._session.declare_publisher(key)
+        self._decl.append(pub)
+        self._pubs[key] = pub
+        self.forwarded.setdefault(key, 0)
+        self.forward_dropped.setdefault(key, 0)
+        return Forwarder(self, key, pub)
+
+    def _forward(self, key: str, msg: m.Message) -> None:
+        buf = self._buf
+        if self._closed:
+            self.forward_dropped[key] += 1
+            return
+        if len(buf) >= self._cap:
+            try:
+                old = buf.popleft()
+            except IndexError:
+                pass
+            else:
+                (self.dropped if old.seq is not None else self.forward_dropped)[old.stream] += 1
+        buf.append(Outgoing(key, msg, None))
 
     def poll_commands(self) -> list[PendingCommand]:
         """Commands and heartbeats received since the last call (answer each command with reply())."""
@@ -333,6 +372,7 @@ class AgentLink:
 
     def stats(self) -> dict:
         return _link_stats(self, send_errors=self.send_errors, encode_errors=self.encode_errors,
+                           forwarded=dict(self.forwarded), forward_dropped=dict(self.forward_dropped),
                            reply_errors=self.reply_errors, replies_dropped=self.replies_dropped,
                            queue_depth=len(self._buf) + len(self._ctl), queue_high_water=self.queue_high_water,
                            queue_size=self._cap, batches=self.batches, last_error=self.last_error)
@@ -435,19 +475,24 @@ class AgentLink:
         last_batch = -1e9
         stopping_deadline = None
         while True:
-            if not buf and not ctl and not self._closed:
-                self._wake.wait(timeout=0.05)  # the timeout keeps desk.expire() going while idle
-            # cleared before the drain: a publish() after this point sets it again, so none is missed
-            self._wake.clear()
-            if buf or ctl:
-                # rung sooner than `gap` after the last batch began (a loop publishing faster than the nominal
-                # rate): let the rest gather. Measured from the batch start, not slept after each batch, so a
-                # late batch never makes the next period's messages wait.
-                wait = last_batch + gap - time.monotonic()
-                if wait > 0 and not self._closed:
-                    time.sleep(wait)
-                last_batch = time.monotonic()
-                self._drain()
+            if gap > 0:
+                # one batch per gap, measured from the batch start (a late batch never delays the next); only
+                # replies (and close) ring, so the loop's publish() never hands this thread a wake-up
+                if not ctl and not self._closed:
+                    self._wake.wait(timeout=max(0.0, last_batch + gap - time.monotonic()))
+                self._wake.clear()
+                if buf or ctl:
+                    last_batch = time.monotonic()
+                    self._drain()
+                elif not self._closed:
+                    last_batch = time.monotonic()  # nothing yet: look again one gap later
+            else:
+                if not buf and not ctl and not self._closed:
+                    self._wake.wait(timeout=0.05)  # the timeout keeps desk.expire() going while idle
+                # cleared before the drain: a publish() after this point sets it again, so none is missed
+                self._wake.clear()
+                if buf or ctl:
+                    self._drain()
             self.desk.expire()
             if self._closed:
                 if stopping_deadline is None:
@@ -456,8 +501,14 @@ class AgentLink:
                     break
 
     def _drain(self) -> int:
-        """Send everything buffered, replies first; returns how many items were handled."""
+        """Send everything buffered, replies first; returns how many items were handled.
+
+        A batch is encoded first and then put back to back: Zenoh's writer
+        gathers puts that arrive while it is busy into one frame, so a tight
+        burst leaves in fewer network writes (fewer wake-ups here and at every
+        receiver) than puts spread out between encodes."""
         n = 0
+        ready: list[tuple[str, bytes]] = []
         for dq in (self._ctl, self._buf):
             k = len(dq)
             items = []
@@ -467,45 +518,84 @@ class AgentLink:
             except IndexError:  # publish() dropped the oldest meanwhile
                 pass
             for item in items:
-                self._handle(item)
+                if isinstance(item, QueryAnswer):  # after the cmd_reply telemetry staged before it, as before
+                    for stream, payload in ready:
+                        self._send(stream, payload)
+                    ready.clear()
+                    self._answer(item)
+                else:
+                    payload = self._encode(item)
+                    if payload is not None:
+                        ready.append((item.stream, payload))
             n += len(items)
+        for stream, payload in ready:
+            self._send(stream, payload)
         if n:
             self.batches += 1
         return n
 
-    def _handle(self, item: "Union[Outgoing, QueryAnswer]") -> None:
-        if isinstance(item, QueryAnswer):
-            q, key = item.query, item.key
+    def _answer(self, item: QueryAnswer) -> None:
+        q, key = item.query, item.key
+        try:
+            q.reply(key, item.reply.encode())
+        except Exception as e:
+            self.reply_errors += 1
+            self.last_error = f"reply on {key}: {e}"
+        finally:
             try:
-                q.reply(key, item.reply.encode())
-            except Exception as e:
-                self.reply_errors += 1
-                self.last_error = f"reply on {key}: {e}"
-            finally:
-                try:
-                    q.drop()
-                except Exception:
-                    pass
-            return
+                q.drop()
+            except Exception:
+                pass
+
+    def _encode(self, item: Outgoing) -> Optional[bytes]:
         stream, msg, seq = item
         try:
-            payload = encode_with_seq(msg, seq)
+            return msg.encode() if seq is None else encode_with_seq(msg, seq)
         except m.MessageError as e:
             self.encode_errors += 1
             if self.encode_errors <= 5:
                 log.warning("telemetry %s not published: %s", stream, e.reason)
             self.last_error = e.reason
-            return
+            return None
+
+    def _send(self, stream: str, payload: bytes) -> None:
         try:
             self._put(stream, payload)
-            self.published[stream] += 1
+            (self.published if stream in self.published else self.forwarded)[stream] += 1
         except Exception as e:
             self.send_errors += 1
             self.last_error = f"put {stream}: {e}"
 
     def _put(self, stream: str, payload: bytes) -> None:
-        """The one place telemetry meets Zenoh (tests replace it to stall the publisher thread)."""
+        """The one place telemetry meets Zenoh (tests replace it to stall the publisher thread).
+
+        stream is a telemetry stream name or a Forwarder's key (both are keys of _pubs)."""
         self._pubs[stream].put(payload)
+
+
+class Forwarder:
+    """AgentLink.forwarder(key): put(msg) sends msg on key in the link's next batch; `matched` says whether
+    anyone subscribes (Zenoh's matching status), so a producer can skip building messages nobody reads."""
+
+    def __init__(self, link: AgentLink, key: str, pub: Any):
+        self.key = key
+        self._link = link
+        self._pub = pub
+        self.matched = bool(pub.matching_status.matching)
+        self._listener = pub.declare_matching_listener(self._on_matching)
+
+    def _on_matching(self, status: Any) -> None:
+        self.matched = bool(status.matching)
+
+    def put(self, msg: m.Message) -> None:
+        self._link._forward(self.key, msg)
+
+    def close(self) -> None:
+        """Stop listening for matches; the publisher itself goes with the link."""
+        try:
+            self._listener.undeclare()
+        except Exception:
+            pass
 
 
 # --- the lockstep link -------------------------------------------------------
@@ -608,5 +698,5 @@ class LocalLink:
         self.close()
 
 
-__all__ = ["LinkConfig", "LinkError", "PendingCommand", "CommandDesk", "AgentLink", "LocalLink",
+__all__ = ["LinkConfig", "LinkError", "PendingCommand", "CommandDesk", "AgentLink", "Forwarder", "LocalLink",
            "COMMAND_VERBS", "TIMEOUT_REASON", "zenoh_config", "encode_with_seq"]

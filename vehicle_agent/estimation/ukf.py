@@ -59,6 +59,18 @@ from .ukf_kernel_filter import _KernelFilter
 from . import ukf_layout
 from .ukf_layout import DIM_Z, IBG, IBX, IBY, IDR, IDU, IK, IR, IU, IV, MEAS_NAMES
 
+
+def __getattr__(name: str):
+    """_BatchedUKF and _VectorMerwePoints stay importable from here, as before the split (tests and bench
+    import them from ukf); the filterpy backend itself is imported only when used: filterpy pulls in
+    scipy.stats, ~0.7 s of every agent process's start-up (the car, hil demo / sim / run, sweep workers)."""
+    if name in ("_BatchedUKF", "_VectorMerwePoints"):
+        from . import ukf_filterpy
+
+        return getattr(ukf_filterpy, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
 STATE_NAMES = ukf_layout.STATE_NAMES
 
 FLAGS = (
