@@ -74,3 +74,13 @@ def test_vehicle_agent_without_can0_says_how_to_bring_it_up():
 def test_hil_run_bad_fault_spec_is_one_line():
     r = _run(*_module("hil.cli"), "run", "circle", "--fault", "melt@3")
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "unknown kind" in r.stderr
+
+
+def test_vehicle_agent_telemetry_batches_reach_its_link_config():
+    import vehicle_agent.cli as va_cli
+
+    ap = va_cli.build_parser()
+    assert va_cli.link_config(ap.parse_args(["--can", "virtual:x"])).min_batch_interval_s == 0.0  # off by default
+    cfg = va_cli.link_config(ap.parse_args(["--can", "virtual:x", "--telemetry-batch-ms", "20", "--vehicle", "car3"]))
+    assert cfg.min_batch_interval_s == pytest.approx(0.020) and cfg.vehicle_id == "car3"
+    cfg.validated()  # within LinkConfig's own bounds

@@ -61,10 +61,23 @@ def build_parser() -> argparse.ArgumentParser:
                     help="exit (axes idle) after this many seconds (> 0)")
     ap.add_argument("--controller-params", default=None, help="controller parameter file (TOML)")
     ap.add_argument("--safety-limits", default=None, help="safety limits file (TOML)")
+    ap.add_argument("--telemetry-batch-ms", type=at.float_range(0.0, 100.0, "ms"), default=0.0, metavar="MS",
+                    help="send the telemetry of every MS milliseconds as one Zenoh write (default 0: one write per "
+                    "control period). Zenoh costs per write at both ends, so 20 cuts the link's CPU on the car and "
+                    "the ground station to about a third, for up to MS ms of extra latency; command replies are "
+                    "never held back (deploy/realtime.md)")
     ap.add_argument("--log", type=at.output_file, default=None, metavar="PATH.mcap",
                     help="also record this agent's CAN traffic and telemetry locally (crash-tolerant MCAP)")
     add_debug_flag(ap)
     return ap
+
+
+def link_config(a: argparse.Namespace):
+    """The agent link's LinkConfig from the command line (one place: preflight checks what the agent opens)."""
+    from .telemetry import LinkConfig
+
+    return LinkConfig(vehicle_id=a.vehicle, listen=tuple(a.listen), connect=tuple(a.connect), config_file=a.config,
+                      min_batch_interval_s=a.telemetry_batch_ms / 1000.0)
 
 
 def preflight(a: argparse.Namespace, p) -> None:
@@ -74,7 +87,7 @@ def preflight(a: argparse.Namespace, p) -> None:
     Agent(), it would be after the bus (and the Zenoh session) were up.
     """
     from . import manoeuvres, safety
-    from .telemetry import LinkConfig, LinkError, zenoh_config
+    from .telemetry import LinkError, zenoh_config
 
     try:
         cfg = manoeuvres.load_params_file(a.controller_params)
@@ -82,8 +95,7 @@ def preflight(a: argparse.Namespace, p) -> None:
         for name in manoeuvres.MANOEUVRES:
             manoeuvres.plan(name, cfg, p)  # solves the equilibria: a plan this car cannot fly is refused now
         safety.load_limits(a.safety_limits, p)
-        zenoh_config(LinkConfig(vehicle_id=a.vehicle, listen=tuple(a.listen), connect=tuple(a.connect),
-                                config_file=a.config).validated())
+        zenoh_config(link_config(a).validated())
     except (ValueError, LinkError) as e:  # ParamsError, SafetyConfigError, InfeasibleEquilibrium, LinkError
         raise ConfigError(one_line(e)) from None
 
@@ -109,11 +121,10 @@ def _main(argv: list[str]) -> int:
     except BusOpenError as e:
         print(f"vehicle-agent: {e}", file=sys.stderr)
         return EXIT_DEVICE
-    from .telemetry import AgentLink, LinkConfig, LinkError
+    from .telemetry import AgentLink, LinkError
 
     try:
-        link = AgentLink(LinkConfig(vehicle_id=a.vehicle, listen=tuple(a.listen), connect=tuple(a.connect),
-                                    config_file=a.config), clock_ns=lambda: int(clock.now() * 1e9))
+        link = AgentLink(link_config(a), clock_ns=lambda: int(clock.now() * 1e9))
     except LinkError as e:
         bus.shutdown()
         print(f"vehicle-agent: {e}", file=sys.stderr)
