@@ -84,7 +84,7 @@ def main(argv=None) -> int:
     rows = []
     hdr = (f"{'car':>4}{'mu':>7}{'C_a':>7}{'T_m':>8}{'Iz':>7} |" + "".join(f"{n:>9}" for n in FITTED)
            + " | err/sigma " + " ".join(f"{n:>5}" for n in FITTED) + f" |{'cpu s':>7}"
-           + ("" if a.no_loop else f" | nominal  fitted (beta rmse deg)"))
+           + ("" if a.no_loop else " | nominal  fitted (beta rmse deg)"))
     print(hdr, flush=True)
     for i, car in enumerate(draw_cars(a.cars, a.seed)):
         log = tmp / f"sysid{i}.mcap"

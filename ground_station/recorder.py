@@ -37,7 +37,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Any, Callable, Optional
 
-from protocol import keys
+from protocol import keys, zenoh_rules
 from protocol import messages as m
 from protocol.mcap_log import McapLogWriter
 
@@ -524,31 +524,13 @@ class Recorder:
         self._stop.set()
         if self._hb_thread is not None:
             self._hb_thread.join(timeout=2.0)
-        for tok in self._tokens.values():
-            try:
-                tok.undeclare()
-            except Exception:
-                pass
-        for d in reversed(self._decl):
-            try:
-                d.undeclare()
-            except Exception:
-                pass
-        for p in self._hb_pubs.values():
-            try:
-                p.undeclare()
-            except Exception:
-                pass
+        zenoh_rules.undeclare_all([*self._tokens.values(), *reversed(self._decl), *self._hb_pubs.values()])
         # empty the rings before undeclaring the subscribers (which deletes the rings)
         self._closing.set()
         end = time.monotonic() + 0.3
         for th, ev in self._drains:
             ev.wait(max(0.0, end - time.monotonic()))
-        for sub in self._subs:
-            try:
-                sub.undeclare()
-            except Exception:
-                pass
+        zenoh_rules.undeclare_all(self._subs)
         for th, _ in self._drains:
             th.join(timeout=2.0)
         self._q.put(_STOP)

@@ -16,6 +16,7 @@ import threading
 from typing import Callable, Optional
 
 from protocol import keys, messages as msg
+from protocol import zenoh_rules
 from vehicle_agent.clock import MonotonicClock
 from vehicle_agent.params import SIM
 
@@ -35,8 +36,6 @@ class TruthPublisher:
     def __init__(self, vehicle_id: str, connect: list[str], listen: list[str]):
         import zenoh
 
-        from protocol import zenoh_rules
-
         zc = zenoh_rules.apply(zenoh.Config(), zenoh_rules.session_overrides(False, "peer", listen, connect))
         self.session = zenoh.open(zc)
         self.pub = self.session.declare_publisher(keys.hil_truth_key(vehicle_id))
@@ -51,8 +50,7 @@ class TruthPublisher:
 
     def close(self) -> None:
         try:
-            self._listener.undeclare()
-            self.pub.undeclare()
+            zenoh_rules.undeclare_all([self._listener, self.pub])
         finally:
             self.session.close()
 

@@ -9,7 +9,7 @@ rule lives in one place.
 from __future__ import annotations
 
 import json
-from typing import Optional, Sequence
+from typing import Any, Iterable, Optional, Sequence
 
 
 def session_overrides(has_config_file: bool, mode: Optional[str] = None, listen: Sequence[str] = (),
@@ -39,3 +39,13 @@ def apply(zc, overrides: list[tuple[str, str]]):
     for k, v in overrides:
         zc.insert_json5(k, v)
     return zc
+
+
+def undeclare_all(entities: Iterable[Any]) -> None:
+    """Undeclare Zenoh entities (tokens, publishers, subscribers, queryables) at close, in the given order,
+    each on its own: one that fails (its session already closing) must not leave the others declared."""
+    for e in entities:
+        try:
+            e.undeclare()
+        except Exception:  # noqa: BLE001 -- best effort at close
+            pass

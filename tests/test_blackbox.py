@@ -35,7 +35,6 @@ def test_sigkilled_agent_log_is_readable(tmp_path):
         while time.monotonic() < deadline and (not log.exists() or log.stat().st_size < 20_000):
             time.sleep(0.1)
         time.sleep(2.0)
-        killed_at = time.monotonic()
         os.kill(p.pid, signal.SIGKILL)
         p.wait(timeout=10)
     finally:

@@ -24,7 +24,7 @@ def test_known_circle_equilibrium():
     np.testing.assert_allclose(e.tau, [-0.080, 0.487, -0.021, 0.299], atol=2e-3)
 
 
-def test_mirror_property():
+def test_mirror_property_at_minus_30_deg():
     a = eq.solve(2.0, math.radians(-30), 2.8)
     b = eq.solve(2.0, math.radians(30), -2.8)
     np.testing.assert_allclose(b.tau, eq.mirror_tau(a.tau), atol=1e-12)

@@ -8,7 +8,6 @@ here would recurse into this test).
 import re
 import shutil
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest

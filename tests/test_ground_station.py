@@ -36,6 +36,7 @@ from protocol import keys
 from protocol import messages as m
 from protocol.mcap_log import McapLogWriter, read_messages, summarize
 from vehicle_agent.telemetry import AgentLink, LinkConfig
+from waiting import wait_until
 
 AGENT_STREAMS = ("state", "torque_cmd", "feedback", "safety", "can_stats", "event")
 GS = [sys.executable, "-m", "ground_station.cli"]
@@ -68,15 +69,6 @@ def recorded(mcap: Path, agents) -> Callable[[], bool]:
                 return False
         return all(got.count(k) >= n for k, n in want.items())
     return pred
-
-
-def wait_until(pred: Callable[[], bool], timeout: float) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(0.02)
-    return pred()
 
 
 # --- a fake agent ------------------------------------------------------------------

@@ -1,4 +1,5 @@
-"""pyflakes over the packages: no unused imports, no undefined or redefined names (issue 18)."""
+"""pyflakes over the packages, the tests and the benches: no unused imports, no undefined or redefined names
+(issue 18). A redefined test function is a test that never runs: one was found this way."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -18,9 +19,9 @@ class _Collect:
             self.lines.append(text.strip())
 
 
-def test_pyflakes_is_clean_on_the_packages():
+def test_pyflakes_is_clean_on_the_packages_tests_and_benches():
     out, err = _Collect(), _Collect()
-    n = checkRecursive([str(ROOT / p) for p in ("protocol", "vehicle_agent", "hil", "ground_station")],
+    n = checkRecursive([str(ROOT / p) for p in ("protocol", "vehicle_agent", "hil", "ground_station", "tests", "bench")],
                        Reporter(out, err))
     assert err.lines == []
     assert n == 0 and out.lines == [], "\n".join(out.lines)

@@ -1,12 +1,12 @@
 """hil.plant_rt's truth publisher: only while someone subscribes; in hil demo, through the agent link."""
 import socket
-import time
 
 import zenoh
 
 from hil.plant_rt import PlantSession
 from protocol import keys, zenoh_rules
 from protocol import messages as m
+from waiting import wait_until
 
 
 def free_port() -> int:
@@ -17,15 +17,6 @@ def free_port() -> int:
 
 def _session(listen=(), connect=()) -> zenoh.Session:
     return zenoh.open(zenoh_rules.apply(zenoh.Config(), zenoh_rules.session_overrides(False, "peer", listen, connect)))
-
-
-def wait_until(cond, timeout_s: float) -> bool:
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        if cond():
-            return True
-        time.sleep(0.02)
-    return cond()
 
 
 def _steps(ps: PlantSession, n: int) -> None:

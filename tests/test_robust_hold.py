@@ -55,7 +55,7 @@ def test_design_is_stable_and_the_mirror_is_the_mirrored_design(name):
         assert np.max(np.abs(rh._f(SIM, np.array([d.u, d.beta, r]), np.array(tau)))) < 1e-5
         assert np.array(K).shape == (4, 10)
     tau_mid, K_mid = d.at(math.copysign(2.65, d.r))
-    (r0, t0, k0), (r1, t1, k1) = d.ladder[0], d.ladder[1]
+    (r0, t0, k0), (_, t1, _) = d.ladder[0], d.ladder[1]
     assert np.allclose(tau_mid, 0.5 * (np.array(t0) + np.array(t1)))
     assert d.gain(d.r) == d.K and d.gain(r0) == k0
     A, B = rh.linearise(SIM, d.u, d.beta, d.r, d.tau_star)

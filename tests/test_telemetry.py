@@ -23,7 +23,6 @@ import json
 import socket
 import threading
 import time
-from typing import Callable
 
 import pytest
 import zenoh
@@ -32,6 +31,7 @@ from protocol import keys
 from protocol import messages as m
 from vehicle_agent.telemetry import (TIMEOUT_REASON, AgentLink, LinkConfig, LinkError, LocalLink,
                                      encode_with_seq)
+from waiting import wait_until
 
 EX = m.example_messages()
 
@@ -40,15 +40,6 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
-
-
-def wait_until(pred: Callable[[], bool], timeout: float = 5.0) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(0.01)
-    return pred()
 
 
 class SimClock:

@@ -385,15 +385,7 @@ class AgentLink:
         self._closed = True
         self._ring()
         self._thread.join(timeout=timeout_s)
-        try:
-            self._token.undeclare()
-        except Exception:
-            pass
-        for d in reversed(self._decl):
-            try:
-                d.undeclare()
-            except Exception:
-                pass
+        zenoh_rules.undeclare_all([self._token, *reversed(self._decl)])
         try:
             self._session.close()
         except Exception:
@@ -592,10 +584,7 @@ class Forwarder:
 
     def close(self) -> None:
         """Stop listening for matches; the publisher itself goes with the link."""
-        try:
-            self._listener.undeclare()
-        except Exception:
-            pass
+        zenoh_rules.undeclare_all([self._listener])
 
 
 # --- the lockstep link -------------------------------------------------------
