@@ -13,6 +13,7 @@ from protocol import argtypes as at
 from protocol.cli import OneLineParser, add_debug_flag, guarded
 
 from . import commands as gc
+from .hold_window import DEFAULT_WINDOW_S
 from .zconf import ConfigError, ConnectError, open_session
 
 EXIT_OK = 0
@@ -124,8 +125,7 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("log", metavar="LOG.mcap", help="an MCAP file written by ground-station or hil")
     rp.add_argument("--json", action="store_true", help="print the metrics as JSON")
     rp.add_argument("--window", metavar="S", type=at.nonneg_float, default=None,
-                    help="seconds excluded after each hold starts (default: ground_station.metrics.DEFAULT_WINDOW_S, "
-                         "1 s)")  # not imported here: numpy is ~0.15 s of every `ground-station cmd`'s start
+                    help=f"seconds excluded after each hold starts (default {DEFAULT_WINDOW_S})")
     rp.add_argument("--plot", metavar="PNG", type=at.output_file, default=None, help="also write the paper-style plot")
     rp.add_argument("--vehicle", type=_vehicle(False), default=argparse.SUPPRESS,
                     help="vehicle to report (default: the only one in the log)")

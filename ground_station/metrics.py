@@ -16,7 +16,7 @@ from typing import Optional
 import numpy as np
 from protocol.timebase import to_ns
 
-DEFAULT_WINDOW_S = 1.0
+from .hold_window import DEFAULT_WINDOW_S
 
 PAPER = {
     "circle": dict(yaw_rate_max=0.0564, yaw_rate_rmse=0.0254, beta_max_deg=0.8141, beta_rmse_deg=0.5407,
