@@ -1,8 +1,9 @@
-"""The ODrive codec's hot calls, today against another revision, side by side in one process.
+"""The ODrive codec's and the IMU node's hot calls, today against another revision, side by side in one process.
 
 The cyclic traffic of a lockstep run is ~3,200 frames per simulated second: the emulators build
 encoder-estimate, torque and heartbeat frames, the driver sends input-torque frames, and both sides
-decode what they receive. This times each of those calls (per-call median over repeats, interleaved
+decode what they receive; the IMU emulator packs and clamps two vectors per sample (400 a simulated
+second). This times each of those calls (per-call median over repeats, interleaved
 old/new so load on the shared machine hits both alike).
 
 Usage: python bench/bench_odrive_codec.py [--baseline REV] [--n 20000] [--repeats 7]
@@ -18,6 +19,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench._baseline import module_at  # noqa: E402
+from protocol import imu_node as new_imu  # noqa: E402
 from protocol import odrive as new  # noqa: E402
 
 
@@ -38,6 +40,13 @@ def cases(od):
     }
 
 
+def imu_cases(imu):
+    return {
+        "imu: pack a vector": lambda: imu._pack_vec("gyro", 3, (0.1, -0.2, 1.3), imu.GYRO_LSB),
+        "imu: clamp_axes": lambda: imu.clamp_axes((0.1, -0.2, 1.3), imu.GYRO_LSB),
+    }
+
+
 def per_call_us(f, n):
     t0 = time.perf_counter()
     for _ in range(n):
@@ -53,6 +62,8 @@ def main() -> int:
     a = ap.parse_args()
     old = module_at(a.baseline, "protocol/odrive.py")
     co, cn = cases(old), cases(new)
+    co.update(imu_cases(module_at(a.baseline, "protocol/imu_node.py")))
+    cn.update(imu_cases(new_imu))
     import dataclasses
 
     def same(x, y):
