@@ -5,10 +5,14 @@ TuningError naming the key), shared by both backends and by the tests that try o
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
+
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10 (pyproject: tomli there)
+    import tomli as tomllib
 
 
 class TuningError(ValueError):
