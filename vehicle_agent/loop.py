@@ -29,7 +29,6 @@ from .equilibrium import InfeasibleEquilibrium
 from .params import SIM, VehicleParams
 
 
-
 class Clock(Protocol):
     def now(self) -> float: ...
     def sleep_until(self, t: float) -> None: ...
@@ -120,9 +119,6 @@ class Agent:
         s = self.seq.get(stream, 0)
         self.seq[stream] = s + 1
         return s
-
-    def _t_ns(self, t: float) -> int:
-        return to_ns(t)
 
     def _measure(self, t: float) -> Measurements:
         st = self.io.driver.status
@@ -308,7 +304,7 @@ class Agent:
         return text
 
     def _note(self, t: float, text: str) -> None:
-        self.link.publish(msg.Event(t_ns=self._t_ns(t), seq=self._next_seq("event"), level="info",
+        self.link.publish(msg.Event(t_ns=to_ns(t), seq=self._next_seq("event"), level="info",
                                     source="controller", text=text))
 
     def _apply(self, out: safety.SafetyOutput, t: float, estop_now: bool) -> None:
@@ -329,7 +325,7 @@ class Agent:
             # the CAN link is back: the axes missed whatever was sent while it was down, so they hear their
             # idle state again (zero torque, IDLE); torque needs the operator's arm (the supervisor latched)
             io.send(drv.disarm_frames(), t)
-            self.link.publish(msg.Event(t_ns=self._t_ns(t), seq=self._next_seq("event"), level="warn", source="can",
+            self.link.publish(msg.Event(t_ns=to_ns(t), seq=self._next_seq("event"), level="warn", source="can",
                                         text=f"CAN link back: idle state re-sent to the axes; supervisor "
                                              f"{out.state.value}, torque only after reset/arm"))
 
@@ -360,7 +356,7 @@ class Agent:
     # ---------------------------------------------------------- telemetry
     def _publish(self, t: float, out: safety.SafetyOutput, m: Measurements, tau_req) -> None:
         link = self.link
-        t_ns = self._t_ns(t)
+        t_ns = to_ns(t)
         plan, cs = self.plan, self.controller_state
         ph = ctl.phase(plan, cs) if plan is not None else "idle"
         if self.rs is not None:  # the reference actually flown (moved where the commanded drift is not feasible)
