@@ -4,9 +4,10 @@ Ids 0x090 (gyro), 0x091 (accel), 0x092 (status). They sit in node 4's
 CANSimple block (0x080-0x09F), which no ODrive may use (node ids 0..3 take
 0x000-0x07F, and :data:`protocol.odrive.RESERVED_NODE_IDS` forbids 4), so
 they cannot collide with a motor controller; they rank below all motor
-traffic and below the project e-stop (0x080). Sent in id order, so bus
-arbitration keeps a sample's frames in order: gyro, accel, then status,
-which closes the sample.
+traffic and below the project e-stop (0x080). Sent in id order: gyro,
+accel, then status. A receiver joins them by counter nibble in any order
+(:class:`ImuAssembler`): the bus keeps the order, a host's receive path
+may not.
 
 Encoding: scaled signed integers, three 20-bit fields per frame (bits 0,
 20, 40; Intel byte order) plus the low 4 bits of the sample counter in
@@ -30,8 +31,10 @@ carried through decode so the CRC covers them as received), byte 7
 CRC-8/SAE-J1850 over gyro data (8 bytes) + accel data (8 bytes) + status
 bytes 0-6. The CRC ties the three frames to one sample: a corrupted, stale
 or mixed-up frame gives ``FrameError(kind="checksum")``; frames whose
-counter nibbles disagree give ``kind="counter"``; a counter step other than
-+1 between good samples is reported as ``ImuSample.missed``.
+counter nibbles disagree give ``kind="counter"`` (:func:`check_sample`; the
+assembler joins frames by nibble, so there a frame with a wrong nibble
+leaves its sample incomplete); a counter step other than +1 between good
+samples is reported as ``ImuSample.missed``.
 """
 from __future__ import annotations
 
@@ -306,82 +309,78 @@ def decode_sample(frames: Iterable[tuple[int, bytes]]) -> ImuSample:
 class ImuAssembler:
     """Joins the frame stream into checked samples (pure: no clock, no I/O).
 
-    ``push`` returns an :class:`ImuSample` when a status frame closes a good
-    sample, None otherwise, and raises FrameError ("counter", "checksum")
-    when the status frame does not match the gyro/accel frames before it.
-    A newer gyro/accel frame replaces a pending one (its sample is lost and
-    shows up as ``missed`` on the next good sample). A bad sample does not
-    advance the counter reference.
+    A sample's three frames are joined by their counter nibble, in whatever
+    order they arrive. The node sends them in id order and a CAN bus keeps
+    that order, but a receiving host need not: Linux may deliver frames
+    queued on two CPUs' backlogs out of order (the VM tier saw a status frame
+    read before the gyro and accel frames the kernel had stamped 2.6 ms
+    earlier). The counter nibbles and the CRC already bind the frames to one
+    sample, so arrival order carries no information and is not required.
+
+    ``push`` returns an :class:`ImuSample` when a frame completes a good
+    sample, None otherwise, and raises FrameError("checksum") when the three
+    frames of a nibble do not make one sample (a corrupted or stale frame).
+    At most two samples are open at once, the one being closed and the one
+    after it. A sample that never completes (a frame lost or corrupted in its
+    nibble) is dropped, counted in ``dropped``, and shows as ``missed`` on the
+    next good sample. A bad sample does not advance the counter reference.
     """
 
+    _OPEN_MAX = 2
+
     def __init__(self) -> None:
-        self._gyro: ImuGyro | None = None
-        self._accel: ImuAccel | None = None
+        self._open: dict[int, list] = {}  # nibble -> [gyro, accel, status] payloads (None: not yet), oldest first
         self._last: int | None = None
         self.good = 0
-        self.bad = 0
+        self.bad = 0  # samples whose frames were all there but did not check (CRC)
+        self.dropped = 0  # samples left incomplete
 
     def push(self, msg: ImuMessage) -> ImuSample | None:
-        cls = msg.__class__
-        if cls is ImuGyro or (cls is not ImuStatus and cls is not ImuAccel and isinstance(msg, ImuGyro)):
-            self._gyro = msg
-            return None
-        if cls is ImuAccel or (cls is not ImuStatus and isinstance(msg, ImuAccel)):
-            self._accel = msg
-            return None
-        if not isinstance(msg, ImuStatus):
+        if not isinstance(msg, (ImuGyro, ImuAccel, ImuStatus)):
             raise TypeError(f"not an IMU message: {msg!r}")
-        gyro, accel = self._gyro, self._accel
-        self._gyro = self._accel = None
-        try:
-            if gyro is None or accel is None:
-                raise FrameError(f"status {msg.counter} arrived without its gyro/accel frames", "counter")
-            if gyro.__class__ is bytes:  # pending from push_frame
-                gyro = ImuGyro.from_payload(gyro)
-            if accel.__class__ is bytes:
-                accel = ImuAccel.from_payload(accel)
-            missed = 0 if self._last is None else (msg.counter - self._last - 1) % 256
-            sample = check_sample(gyro, accel, msg, missed)
-        except FrameError:
-            self.bad += 1
-            raise
-        self._last = msg.counter
-        self.good += 1
-        return sample
-
+        return self.push_frame(*msg.encode())
 
     def push_frame(self, arbitration_id: int, data: bytes) -> ImuSample | None:
-        """``push(decode_imu(arbitration_id, data))`` for an 8-byte frame of an IMU id, the same
-        result and the same FrameError, without building the three frame messages: a receiver's
-        hot path (three frames a sample at the IMU rate)."""
+        """One received frame of an IMU id, as (id, payload): the receiver's hot path (three frames a
+        sample at the IMU rate), no message objects are built. ``push`` of a message is this on its
+        encoding."""
         if data.__class__ is not bytes:
             data = bytes(data)
         if len(data) != 8 or arbitration_id not in _TYPES:
-            return self.push(decode_imu(arbitration_id, data))
-        if arbitration_id == GYRO_ID:
-            self._gyro = data  # pending as received; push() decodes it if it closes the sample
+            decode_imu(arbitration_id, data)  # raises the frame's FrameError (unknown_id, bad_dlc)
+        slot = arbitration_id - GYRO_ID  # 0 gyro, 1 accel, 2 status
+        nib = data[0] & 0xF if slot == 2 else data[7] >> 4  # status byte 0; the vectors' bits 60-63
+        open_ = self._open
+        frames = open_.get(nib)
+        if frames is None or frames[slot] is not None:
+            # a new sample; a second frame of one kind means the frames held under this nibble were a
+            # lost sample's (or a duplicate): start again from this one
+            if frames is not None:
+                del open_[nib]
+                self.dropped += 1
+            if len(open_) >= self._OPEN_MAX:
+                del open_[next(iter(open_))]
+                self.dropped += 1
+            frames = open_[nib] = [None, None, None]
+        frames[slot] = data
+        if None in frames:
             return None
-        if arbitration_id == ACCEL_ID:
-            self._accel = data
-            return None
-        gyro, accel = self._gyro, self._accel
-        if not (gyro.__class__ is bytes and accel.__class__ is bytes):
-            return self.push(ImuStatus.from_payload(data))  # a pending message (push) or a missing frame
-        self._gyro = self._accel = None
-        counter, flags, t_us, temp, _ = _STATUS.unpack_from(data)
-        gc, gxyz = _unpack_vec(gyro, GYRO_LSB)
-        ac, axyz = _unpack_vec(accel, ACCEL_LSB)
-        try:  # check_sample, on the raw frames
-            nib = counter & 0xF
-            if gc != nib or ac != nib:
-                raise FrameError(
-                    f"counter nibbles gyro={gc} accel={ac} status={counter}&0xF={nib} disagree", "counter")
-            want = crc8(gyro + accel + data[:7])
-            if data[7] != want:
-                raise FrameError(f"sample {counter}: CRC 0x{data[7]:02X}, computed 0x{want:02X}", "checksum")
-        except FrameError:
+        del open_[nib]
+        if open_:  # samples opened before this one are lost; keep only the next one, which may have begun
+            nxt = (nib + 1) & 0xF
+            for k in [k for k in open_ if k != nxt]:
+                del open_[k]
+                self.dropped += 1
+        return self._close(*frames)
+
+    def _close(self, gyro: bytes, accel: bytes, status: bytes) -> ImuSample:
+        counter, flags, t_us, temp, _ = _STATUS.unpack_from(status)
+        want = crc8(gyro + accel + status[:7])
+        if status[7] != want:
             self.bad += 1
-            raise
+            raise FrameError(f"sample {counter}: CRC 0x{status[7]:02X}, computed 0x{want:02X}", "checksum")
+        _, gxyz = _unpack_vec(gyro, GYRO_LSB)
+        _, axyz = _unpack_vec(accel, ACCEL_LSB)
         missed = 0 if self._last is None else (counter - self._last - 1) % 256
         self._last = counter
         self.good += 1

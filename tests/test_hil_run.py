@@ -172,6 +172,33 @@ def test_bad_frames_rejected_counted_and_kind_reported():
         evil.shutdown()
 
 
+def test_imu_frames_out_of_order_on_the_socket_are_not_a_counter_jump():
+    """The VM tier's vcan0 once delivered a sample's status frame before its gyro and accel frames
+    (two CPUs' receive backlogs), and the agent faulted the car on "IMU frame counter jumped". The
+    agent joins a sample's frames by counter nibble: reordered samples are taken, none counted lost."""
+    chan = "imu-reorder"
+    agent_bus = can.Bus(interface="lockstep", channel=chan)
+    imu = can.Bus(interface="lockstep", channel=chan)
+    io = CanIO(agent_bus, ODriveDriver())
+    try:
+        orders = [(0, 1, 2), (2, 0, 1), (0, 2, 1), (1, 2, 0), (0, 1, 2)]
+        for c, order in enumerate(orders, start=100):
+            frames = [fr.encode() for fr in imu_node.sample_frames(
+                imu_node.ImuSample(c, (0.0, 0.0, 0.01 * c), (0.0, 0.0, 9.81)))]
+            for i in order:
+                aid, data = frames[i]
+                imu.send(can.Message(arbitration_id=aid, data=data, is_extended_id=False))
+            io.poll(0.005 * c)
+            jump, cks, _, _ = io.take_flags()
+            assert not jump and cks == 0, order
+            assert io.imu.sample.counter == c and io.imu.sample.gyro[2] == pytest.approx(0.01 * c, abs=1e-4)
+        assert (io.imu.good, io.imu.missed) == (len(orders), 0)
+        assert not any(k.startswith("imu_") for k in io.stats.rx_errors)
+    finally:
+        agent_bus.shutdown()
+        imu.shutdown()
+
+
 def test_garbage_is_visible_in_can_stats_telemetry(tmp_path):
     out = tmp_path / "g.mcap"
     run = LockstepRun(RunConfig(scenario="circle", seed=2, estimator="none"), out=str(out))

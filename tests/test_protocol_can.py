@@ -364,17 +364,70 @@ def test_imu_assembler_counts_jumps_and_errors():
     asm.push(g)
     asm.push(imu_node.ImuAccel(a.counter, a.x + imu_node.ACCEL_LSB, a.y, a.z))
     assert_kind("checksum", asm.push, s)
-    # status without its data frames
-    assert_kind("counter", asm.push, imu_node.sample_frames(_sample(counter=7))[2])
+    # a status without its data frames opens a sample that never completes: dropped, and the next
+    # good sample shows the jump
+    assert asm.push(imu_node.sample_frames(_sample(counter=7))[2]) is None
     for m in imu_node.sample_frames(_sample(counter=8)):
         r = asm.push(m)
-    assert (r.counter, r.missed, asm.good, asm.bad) == (8, 2, 9, 2)
-    # a lost status: the next gyro/accel replace the pending ones; the jump shows
+    assert (r.counter, r.missed, asm.good, asm.bad, asm.dropped) == (8, 2, 9, 1, 1)
+    # a lost status: sample 9 stays open until 10 closes; the jump shows
     for m in imu_node.sample_frames(_sample(counter=9))[:2]:
         assert asm.push(m) is None
     for m in imu_node.sample_frames(_sample(counter=10)):
         r = asm.push(m)
-    assert (r.counter, r.missed) == (10, 1)
+    assert (r.counter, r.missed, asm.dropped) == (10, 1, 2)
+
+
+def _payloads(c: int, **kw) -> list[tuple[int, bytes]]:
+    return [m.encode() for m in imu_node.sample_frames(_sample(counter=c, **kw))]
+
+
+def test_imu_assembler_joins_a_samples_frames_in_any_order():
+    """The VM tier's vcan0 delivered a status frame before the gyro and accel frames the kernel had
+    stamped 2.6 ms earlier (two CPUs' receive backlogs). The nibbles and CRC bind a sample, not the
+    arrival order: every order of one sample, and two samples interleaved, give good samples, none lost."""
+    import itertools
+    c = 40
+    for perm in itertools.permutations(range(3)):
+        for push in ("push", "push_frame"):
+            asm = imu_node.ImuAssembler()
+            got = []
+            for k in range(3):  # three samples, each in this order
+                frames = _payloads(c + k, gyro=(0.01 * k, 0.0, 0.5))
+                for i in perm:
+                    aid, data = frames[i]
+                    r = asm.push(imu_node.decode_imu(aid, data)) if push == "push" else asm.push_frame(aid, data)
+                    if r is not None:
+                        got.append(r)
+            assert [(s.counter, s.missed) for s in got] == [(c, 0), (c + 1, 0), (c + 2, 0)], (perm, push)
+            assert [s.gyro[0] for s in got] == pytest.approx([0.0, 0.01, 0.02], abs=imu_node.GYRO_LSB)
+            assert (asm.good, asm.bad, asm.dropped) == (3, 0, 0)
+    # the next sample's gyro and accel before this sample's status (the capture's pattern, one later)
+    a0, a1 = _payloads(60), _payloads(61)
+    asm = imu_node.ImuAssembler()
+    out = [asm.push_frame(*f) for f in (a0[0], a0[1], a1[0], a1[1], a0[2], a1[2])]
+    assert [(s.counter, s.missed) for s in out if s is not None] == [(60, 0), (61, 0)]
+    assert asm.dropped == 0
+
+
+def test_imu_assembler_still_catches_a_wrong_frame_when_order_is_free():
+    """Freedom of order must not let a stale or foreign frame into a sample: a gyro from 16 samples
+    back has the right nibble and fails the CRC; a frame with a flipped nibble leaves its sample open,
+    dropped when the next one closes, and the jump shows on it."""
+    asm = imu_node.ImuAssembler()
+    for f in _payloads(0x26):
+        asm.push_frame(*f)
+    stale = _payloads(0x17, gyro=(0.3, 0.0, 0.0))[0]
+    g, a, s = _payloads(0x27)
+    asm.push_frame(*s)
+    asm.push_frame(*stale)
+    assert_kind("checksum", asm.push_frame, *a)
+    g, a, s = _payloads(0x28)
+    bad_nibble = (g[0], g[1][:7] + bytes([g[1][7] ^ 0x10]))
+    assert asm.push_frame(*bad_nibble) is None and asm.push_frame(*a) is None and asm.push_frame(*s) is None
+    r = [asm.push_frame(*f) for f in _payloads(0x29)][-1]
+    assert (r.counter, r.missed) == (0x29, 2)  # 0x27 (bad CRC) and 0x28 (incomplete) lost
+    assert (asm.good, asm.bad) == (2, 1) and asm.dropped >= 1
 
 
 # --- e-stop ------------------------------------------------------------------------
