@@ -3,7 +3,7 @@
 The cyclic traffic of a lockstep run is ~3,200 frames per simulated second: the emulators build
 encoder-estimate, torque and heartbeat frames, the driver sends input-torque frames, and both sides
 decode what they receive; the IMU emulator packs and clamps two vectors per sample (400 a simulated
-second). This times each of those calls (per-call median over repeats, interleaved
+second) and the agent assembles each sample from its three frames (200). This times each of those calls (per-call median over repeats, interleaved
 old/new so load on the shared machine hits both alike).
 
 Usage: python bench/bench_odrive_codec.py [--baseline REV] [--n 20000] [--repeats 7]
@@ -40,10 +40,23 @@ def cases(od):
     }
 
 
+def _assemble_one_sample(imu):
+    """The agent's receive side: one sample's three frames into a running assembler (200 a simulated second)."""
+    frames = [imu.sample_payloads(c, (0.1, -0.2, 1.3), (0.5, 0.1, 9.81)) for c in range(256)]
+    asm, k = imu.ImuAssembler(), [0]
+
+    def one() -> None:
+        k[0] = i = (k[0] + 1) & 0xFF
+        for aid, data in frames[i]:
+            asm.push_frame(aid, data)
+    return one
+
+
 def imu_cases(imu):
     return {
         "imu: pack a vector": lambda: imu._pack_vec("gyro", 3, (0.1, -0.2, 1.3), imu.GYRO_LSB),
         "imu: clamp_axes": lambda: imu.clamp_axes((0.1, -0.2, 1.3), imu.GYRO_LSB),
+        "imu: assemble a sample (3 frames)": _assemble_one_sample(imu),
     }
 
 
@@ -73,14 +86,14 @@ def main() -> int:
 
     for k in cn:  # same bytes / same message
         assert same(co[k](), cn[k]()), k
-    print(f"{'call':<28} {a.baseline + ' us':>10} {'now us':>10} {'now/old':>8}")
+    print(f"{'call':<34} {a.baseline + ' us':>10} {'now us':>10} {'now/old':>8}")
     for k in cn:
         o, nw = [], []
         for _ in range(a.repeats):
             o.append(per_call_us(co[k], a.n))
             nw.append(per_call_us(cn[k], a.n))
         mo, mn = statistics.median(o), statistics.median(nw)
-        print(f"{k:<28} {mo:>10.2f} {mn:>10.2f} {mn / mo:>8.2f}")
+        print(f"{k:<34} {mo:>10.2f} {mn:>10.2f} {mn / mo:>8.2f}")
     return 0
 
 
