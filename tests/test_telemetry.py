@@ -354,6 +354,39 @@ def test_agent_link_times_out_when_the_loop_does_not_answer(connected):
     assert link.stats()["command_timeouts"] == 1
 
 
+def test_forwarded_messages_share_the_buffer_and_are_counted_as_forwarded_when_dropped():
+    """A Forwarder's messages (hil demo's truth) wait in the link's one bounded buffer: when it is full the
+    oldest goes, counted under its stream or under the Forwarder's key, never under the other's."""
+    port = free_port()
+    link = AgentLink(LinkConfig(vehicle_id="car0", listen=(f"tcp/127.0.0.1:{port}",), queue_size=8))
+    release, entered = threading.Event(), threading.Event()
+
+    def stalled_put(stream: str, payload: bytes) -> None:
+        entered.set()
+        release.wait(10)
+
+    key = keys.hil_truth_key("car0")
+    fwd = link.forwarder(key)
+    link._put = stalled_put  # type: ignore[method-assign]
+    try:
+        link.publish(EX["drift.State"])
+        assert entered.wait(2)  # that one is inside the stalled put; the buffer is empty
+        for _ in range(20):
+            fwd.put(EX["drift.HilTruth"])
+        s = link.stats()
+        assert s["forward_dropped"] == {key: 12} and s["dropped"]["state"] == 0 and s["queue_depth"] == 8
+        for _ in range(3):  # telemetry evicts the oldest forwarded messages
+            link.publish(EX["drift.State"])
+        s = link.stats()
+        assert s["forward_dropped"] == {key: 15} and s["dropped_total"] == 0 and s["queue_depth"] == 8
+    finally:
+        release.set()
+        fwd.close()
+        link.close()
+    fwd.put(EX["drift.HilTruth"])  # after close: dropped, counted
+    assert link.stats()["forward_dropped"] == {key: 16}
+
+
 def test_publish_never_blocks_when_the_publisher_is_stalled_or_the_session_closed():
     port = free_port()
     link = AgentLink(LinkConfig(vehicle_id="car0", listen=(f"tcp/127.0.0.1:{port}",), queue_size=64))

@@ -320,17 +320,7 @@ class AgentLink:
         if admitted is None:
             return
         stream, seq = admitted
-        buf = self._buf
-        depth = len(buf)
-        if depth >= self._cap:
-            try:
-                old = buf.popleft()  # the publisher thread may have emptied it meanwhile
-            except IndexError:
-                pass
-            else:
-                (self.dropped if old.seq is not None else self.forward_dropped)[old.stream] += 1
-                depth -= 1
-        buf.append(Outgoing(stream, msg, seq))
+        depth = self._enqueue(Outgoing(stream, msg, seq))
         if depth >= self.queue_high_water:
             self.queue_high_water = depth + 1
         if not self._timed and not self._wake.is_set():
@@ -353,18 +343,26 @@ class AgentLink:
         return Forwarder(self, key, pub)
 
     def _forward(self, key: str, msg: m.Message) -> None:
-        buf = self._buf
         if self._closed:
             self.forward_dropped[key] += 1
             return
-        if len(buf) >= self._cap:
+        self._enqueue(Outgoing(key, msg, None))
+
+    def _enqueue(self, item: Outgoing) -> int:
+        """Append item to the buffer; when it is full the oldest item goes, counted under its stream (or its
+        Forwarder's key). Returns the depth the item found."""
+        buf = self._buf
+        depth = len(buf)
+        if depth >= self._cap:
             try:
-                old = buf.popleft()
+                old = buf.popleft()  # the publisher thread may have emptied it meanwhile
             except IndexError:
                 pass
             else:
                 (self.dropped if old.seq is not None else self.forward_dropped)[old.stream] += 1
-        buf.append(Outgoing(key, msg, None))
+                depth -= 1
+        buf.append(item)
+        return depth
 
     def poll_commands(self) -> list[PendingCommand]:
         """Commands and heartbeats received since the last call (answer each command with reply())."""
