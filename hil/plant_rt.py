@@ -39,18 +39,18 @@ class TruthPublisher:
         zc = zenoh_rules.apply(zenoh.Config(), zenoh_rules.session_overrides(False, "peer", listen, connect))
         self.session = zenoh.open(zc)
         self.pub = self.session.declare_publisher(keys.hil_truth_key(vehicle_id))
-        self.matched = bool(self.pub.matching_status.matching)
-        self._listener = self.pub.declare_matching_listener(self._on_matching)
+        self._match = zenoh_rules.Matching(self.pub)
 
-    def _on_matching(self, status) -> None:
-        self.matched = bool(status.matching)
+    @property
+    def matched(self) -> bool:
+        return self._match.matched
 
     def put(self, m: msg.Message) -> None:
         self.pub.put(m.encode())
 
     def close(self) -> None:
         try:
-            zenoh_rules.undeclare_all([self._listener, self.pub])
+            zenoh_rules.undeclare_all([self._match.listener, self.pub])
         finally:
             self.session.close()
 

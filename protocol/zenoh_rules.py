@@ -49,3 +49,15 @@ def undeclare_all(entities: Iterable[Any]) -> None:
             e.undeclare()
         except Exception:  # noqa: BLE001 -- best effort at close
             pass
+
+
+class Matching:
+    """Whether a Zenoh publisher has a subscriber now, kept current by Zenoh's matching listener: a producer
+    reads `matched` to skip building and encoding messages nobody receives. Undeclare `listener` at close."""
+
+    def __init__(self, pub: Any):
+        self.matched = bool(pub.matching_status.matching)
+        self.listener = pub.declare_matching_listener(self._on_matching)
+
+    def _on_matching(self, status: Any) -> None:
+        self.matched = bool(status.matching)

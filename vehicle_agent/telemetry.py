@@ -571,18 +571,18 @@ class Forwarder:
         self.key = key
         self._link = link
         self._pub = pub
-        self.matched = bool(pub.matching_status.matching)
-        self._listener = pub.declare_matching_listener(self._on_matching)
+        self._match = zenoh_rules.Matching(pub)
 
-    def _on_matching(self, status: Any) -> None:
-        self.matched = bool(status.matching)
+    @property
+    def matched(self) -> bool:
+        return self._match.matched
 
     def put(self, msg: m.Message) -> None:
         self._link._forward(self.key, msg)
 
     def close(self) -> None:
         """Stop listening for matches; the publisher itself goes with the link."""
-        zenoh_rules.undeclare_all([self._listener])
+        zenoh_rules.undeclare_all([self._match.listener])
 
 
 # --- the lockstep link -------------------------------------------------------
